@@ -1,0 +1,30 @@
+# Two entry points (README): `make up` runs the embedded default, `make test` runs the tests.
+# Both create .venv when it is missing.
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+
+$(STAMP): pyproject.toml
+	python3 -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	# The CPU build of torch lies on this machine's disk; asking for it first keeps pip from pulling CUDA.
+	$(PY) -m pip install -q torch==2.13.0
+	$(PY) -m pip install -q -e '.[dev]'
+	touch $(STAMP)
+
+.PHONY: venv up test lint bench
+venv: $(STAMP)
+
+up: $(STAMP)
+	$(VENV)/bin/facefind up $(ARGS)
+
+test: $(STAMP)
+	$(VENV)/bin/ruff check .
+	$(PY) -m pytest -q $(ARGS)
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
+
+bench: $(STAMP)
+	$(PY) bench/replay_env.py
+	$(PY) bench/learner.py

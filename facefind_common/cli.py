@@ -1,0 +1,82 @@
+"""The `facefind` command. Each subcommand imports what it needs, so `facefind --help` stays instant."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def _capture(args) -> int:
+    from .capture import CaptureSpec, capture, coverage_table, parse_persons
+    from .dataset import load
+
+    spec = CaptureSpec(rig=args.rig, persons=parse_persons(args.persons),
+                       variants=tuple(int(v) for v in args.variants.split(",")), fine_tilt=args.fine_tilt,
+                       width=args.width, height=args.height, jpeg=args.jpeg)
+    path = capture(spec, args.out, workers=args.workers, force=args.force)
+    data = load(path)
+    print(f"capture: {path} ({data.n_scenes} scenes x {data.grid.size} poses)")
+    print(coverage_table(data))
+    return 0
+
+
+def _oracle(args) -> int:
+    import numpy as np
+
+    from .envs import make_replay_env
+    from .oracle import histogram
+
+    env = make_replay_env(args.dataset)
+    w = env.world
+    for split in ("train", "eval"):
+        ids = w.start_ids(split)
+        d = w.dist.reshape(-1)[ids]
+        print(f"{split} starts: {len(ids)}, oracle mean steps {d.mean():.3f}, median {np.median(d):.0f}, "
+              f"max {d.max()}")
+        print("  steps histogram:", histogram(d))
+    visible = (w.parts != 0) & ~w.success
+    unreachable = visible & (w.dist < 0)
+    print(f"visible non-success poses unreachable (parity class without success): {int(unreachable.sum())} "
+          f"of {int(visible.sum())}; beyond the 20-step cap: {int((visible & (w.dist > 20)).sum())}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="facefind", description=__doc__)
+    sub = p.add_subparsers(dest="command", required=True)
+
+    c = sub.add_parser("capture", help="render a rig's pose grid into a capture dataset (MCAP)")
+    c.add_argument("--rig", choices=["arm", "ptz"], required=True)
+    c.add_argument("--persons", default="0", help="person ids, e.g. 0-9,12 (default 0)")
+    c.add_argument("--variants", default="0", help="capture variants, e.g. 0,1 (ptz train/test images)")
+    c.add_argument("--out", type=Path, default=None, help="output .mcap (default data/captures/<rig>-<hash>.mcap)")
+    c.add_argument("--fine-tilt", action="store_true", help="ptz: the paper's 13pi/8748 tilt step")
+    c.add_argument("--width", type=int, default=None)
+    c.add_argument("--height", type=int, default=None)
+    c.add_argument("--jpeg", action="store_true", help="also store full-resolution JPEG frames")
+    c.add_argument("--workers", type=int, default=None, help="processes (default: every core)")
+    c.add_argument("--force", action="store_true", help="overwrite an existing file made with other parameters")
+    c.set_defaults(func=_capture)
+
+    o = sub.add_parser("oracle", help="BFS optimal steps from every start of a capture")
+    o.add_argument("dataset", type=Path)
+    o.set_defaults(func=_oracle)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    from .dataset import DatasetError
+
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except (DatasetError, FileNotFoundError) as e:
+        print(f"facefind {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
