@@ -62,6 +62,18 @@ def build_parser() -> argparse.ArgumentParser:
     o = sub.add_parser("oracle", help="BFS optimal steps from every start of a capture")
     o.add_argument("dataset", type=Path)
     o.set_defaults(func=_oracle)
+    t = sub.add_parser("train", help="single-process DQN training (the reference loop)")
+    t.add_argument("--rig", choices=["arm", "ptz"], default="arm")
+    t.add_argument("--env", choices=["replay", "sim"], default="replay", help="replay a capture or render live")
+    t.add_argument("--dataset", type=Path, default=None, help="capture .mcap (default: captured on first use)")
+    t.add_argument("--persons", default="0", help="training persons, e.g. 0-9")
+    t.add_argument("--eval-persons", default=None, help="held-out persons to evaluate on, e.g. 10-14")
+    t.add_argument("--total-env-steps", type=int, default=None)
+    t.add_argument("--until-success", type=float, default=None, help="stop once an eval reaches this success")
+    t.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a DQNConfig field")
+    t.add_argument("--run-dir", type=Path, default=None)
+    t.add_argument("--resume", type=Path, default=None, metavar="RUN_DIR", help="continue a run from its checkpoint")
+    t.set_defaults(func=lambda a: __import__("facefind_common.train", fromlist=["run"]).run(a))
     return p
 
 

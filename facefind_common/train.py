@@ -1,0 +1,162 @@
+"""`facefind train`: the single-process reference run (CleanRL style) on any env or capture.
+
+It wires dqn.train (the one loop, the same update step as the distributed learner) to an env, the paper's
+evaluation protocol on held-out starts (optionally held-out persons), a progress bar and a run folder:
+
+    runs/<time>/config.json      the DQNConfig and the env description
+    runs/<time>/metrics.jsonl    progress rows (loss, mean Q, rates, epsilon) and eval rows (Fig 5-7 data)
+    runs/<time>/checkpoint/      safetensors checkpoint (resume with --resume RUN_DIR)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+from .dqn import DQNConfig
+from .evaluate import evaluate, probe_start_ids, probe_states
+
+
+def parse_overrides(pairs: list[str]) -> dict:
+    """['lr=3e-4', 'double_dqn=true'] -> typed values by DQNConfig's field types."""
+    types = {f.name: f.type for f in dataclasses.fields(DQNConfig)}
+    out = {}
+    for pair in pairs:
+        if "=" not in pair:
+            raise ValueError(f"--set expects key=value, got {pair!r}")
+        k, v = pair.split("=", 1)
+        if k not in types:
+            raise ValueError(f"--set: unknown DQNConfig field {k!r}; fields: {', '.join(sorted(types))}")
+        t = str(types[k])
+        if "bool" in t:
+            if v.lower() not in ("true", "false", "1", "0"):
+                raise ValueError(f"--set {k}: expected true/false, got {v!r}")
+            out[k] = v.lower() in ("true", "1")
+        elif "int" in t and "float" not in t:
+            out[k] = int(float(v))
+        elif "float" in t:
+            out[k] = None if v.lower() == "none" else float(v)
+        else:
+            out[k] = v
+    return out
+
+
+def make_eval_fn(eval_env, episodes: int = 100, seed: int = 1234, log=None):
+    """The paper's protocol plus the Fig 7 probe Q-values, on a fixed set of held-out starts."""
+    probes = probe_start_ids(eval_env)
+    probe_obs = probe_states(eval_env, probes)
+
+    def eval_fn(learner) -> dict:
+        res = evaluate(eval_env, learner.act, episodes=episodes, iteration=learner.updates, seed=seed)
+        q = learner.q_values(probe_obs)
+        out = {**res.summary(), "probe_q": q[:, :2].tolist(), "probe_ids": probes.tolist()}
+        if log is not None:
+            log({"kind": "eval", **out, "time": time.time()})
+        return out
+
+    return eval_fn
+
+
+def default_capture(rig: str, persons: tuple[int, ...], variants: tuple[int, ...] = (0,)) -> Path:
+    """The capture a rig/person set needs, rendered (with a progress bar) the first time only."""
+    from .capture import CaptureSpec, capture
+
+    return capture(CaptureSpec(rig=rig, persons=persons, variants=variants))
+
+
+class MetricsLog:
+    def __init__(self, path: Path):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self._f = open(path, "a", buffering=1)
+
+    def __call__(self, row: dict) -> None:
+        self._f.write(json.dumps(row, default=float) + "\n")
+
+    def close(self) -> None:
+        self._f.close()
+
+
+def run(args) -> int:
+    from tqdm import tqdm
+
+    from .capture import parse_persons
+    from .dqn import train
+    from .envs import make_replay_env, make_sim_env
+
+    overrides = parse_overrides(args.set or [])
+    if args.total_env_steps:
+        overrides["total_env_steps"] = args.total_env_steps
+    run_dir = Path(args.resume) if args.resume else Path(args.run_dir or f"runs/train-{time.strftime('%Y%m%d-%H%M%S')}")
+    if args.resume:
+        saved = json.loads((run_dir / "config.json").read_text())
+        cfg = DQNConfig.from_dict({**saved["dqn"], **overrides})
+        env_desc = saved["env"]
+    else:
+        cfg = DQNConfig(**overrides)
+        persons = parse_persons(args.persons)
+        eval_persons = parse_persons(args.eval_persons) if args.eval_persons else None
+        env_desc = {"kind": args.env, "rig": args.rig, "persons": list(persons),
+                    "eval_persons": list(eval_persons) if eval_persons else None,
+                    "dataset": str(args.dataset) if args.dataset else None}
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "config.json").write_text(json.dumps({"dqn": cfg.to_dict(), "env": env_desc}, indent=2))
+
+    persons = tuple(env_desc["persons"])
+    eval_persons = tuple(env_desc["eval_persons"]) if env_desc["eval_persons"] else None
+    all_persons = tuple(dict.fromkeys(persons + (eval_persons or ())))
+    dataset = env_desc["dataset"] or default_capture(env_desc["rig"], all_persons)
+    if env_desc["kind"] == "replay":
+        env = make_replay_env(dataset, persons=list(persons))
+    else:
+        env = make_sim_env(env_desc["rig"], persons)
+    # Evaluation always runs on a capture: its held-out starts are fixed and the oracle knows them.
+    eval_env = make_replay_env(dataset, persons=list(eval_persons or persons))
+
+    log = MetricsLog(run_dir / "metrics.jsonl")
+    bar = tqdm(total=cfg.total_env_steps, desc="train", unit="step", dynamic_ncols=True)
+    last_eval: dict = {}
+    t0 = time.perf_counter()
+
+    def on_progress(stats: dict) -> None:
+        if "eval" in stats:
+            last_eval.update(stats["eval"])
+        else:
+            log({"kind": "progress", **stats, "time": time.time(), "wall_s": time.perf_counter() - t0})
+        bar.n = stats["env_steps"]
+        post = {"upd/s": f"{stats['updates_per_s']:.0f}", "eps": f"{stats['epsilon']:.2f}",
+                "loss": f"{stats['loss']:.4f}"}
+        if last_eval:
+            post["eval"] = (f"succ {last_eval['success_rate']:.2f} steps {last_eval['avg_steps']:.1f} "
+                            f"gap {last_eval['gap'] or float('nan'):.2f} @{last_eval['updates']}")
+        bar.set_postfix(post, refresh=True)
+        if args.until_success and last_eval.get("success_rate", 0) >= args.until_success:
+            raise _ReachedLevel
+
+    eval_fn = make_eval_fn(eval_env, log=lambda row: log({**row, "wall_s": time.perf_counter() - t0}))
+    try:
+        result = train(env, cfg, eval_fn=eval_fn, on_progress=on_progress, checkpoint_dir=run_dir / "checkpoint",
+                       resume=bool(args.resume))
+        final = result.evals[-1] if result.evals else {}
+    except _ReachedLevel:
+        final = last_eval
+    finally:
+        bar.close()
+        log.close()
+    wall = time.perf_counter() - t0
+    print(f"run folder: {run_dir}  wall {wall:.0f} s")
+    if final:
+        print(f"final eval @ {final['updates']} updates: success {final['success_rate']:.3f}, "
+              f"avg steps {final['avg_steps']:.2f}, avg reward {final['avg_reward']:.3f}, "
+              f"oracle {final['oracle_steps']}, gap {final['gap']}")
+    return 0
+
+
+class _ReachedLevel(Exception):
+    pass
+
+
+def summarize_metrics(path: Path) -> list[dict]:
+    return [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
+
