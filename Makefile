@@ -18,7 +18,13 @@ venv: $(STAMP)
 up: $(STAMP)
 	$(VENV)/bin/facefind up $(ARGS)
 
-test: $(STAMP)
+NODE_READER := tests/node/node_modules/.package-lock.json
+
+# The independent MCAP reader (Foxglove's TypeScript library) that the tests compare against.
+$(NODE_READER): tests/node/package-lock.json
+	npm ci --prefix tests/node --ignore-scripts --no-audit --no-fund
+
+test: $(STAMP) $(NODE_READER)
 	$(VENV)/bin/ruff check .
 	$(PY) -m pytest -q $(ARGS)
 
