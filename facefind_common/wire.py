@@ -473,6 +473,8 @@ class Transitions(Message):
         "weights_version": _Array(("int64",), ((1, MAX_T),)),
         "priorities": _Array(("float32",), ((1, MAX_T),), finite=True, optional=True),
         "poses": _Array(("float32",), ((2, MAX_T + 1), (1, MAX_POSE_DIM)), finite=True, optional=True),
+        # Face box per frame, x, y, w, h normalised to [0, 1] of the full frame; NaN where none was detected.
+        "faces": _Array(("float32",), ((2, MAX_T + 1), 4), optional=True),
         "real": _Bool(),
         "n_actions": _Int(1, MAX_ACTIONS),
     }
@@ -492,6 +494,7 @@ class Transitions(Message):
     run: str | None = None
     priorities: np.ndarray | None = None  # (T,) float32, >= 0
     poses: np.ndarray | None = None  # (T+1, k) float32
+    faces: np.ndarray | None = None  # (T+1, 4) float32, normalised x, y, w, h; NaN = no face
 
     @property
     def n_steps(self) -> int:
@@ -505,8 +508,14 @@ class Transitions(Message):
             arr = getattr(self, name)
             if arr is not None and arr.shape != (t,):
                 raise WireError("bad_shape", f"{name} has shape {arr.shape}, want ({t},)")
-        if self.poses is not None and self.poses.shape[0] != t + 1:
-            raise WireError("bad_shape", f"poses has {self.poses.shape[0]} rows for {t} steps (want T+1)")
+        for name in ("poses", "faces"):
+            arr = getattr(self, name)
+            if arr is not None and arr.shape[0] != t + 1:
+                raise WireError("bad_shape", f"{name} has {arr.shape[0]} rows for {t} steps (want T+1)")
+        if self.faces is not None:
+            known = self.faces[~np.isnan(self.faces)]
+            if known.size and (known.min() < 0 or known.max() > 1):
+                raise WireError("out_of_range", "faces must be normalised to [0, 1] (or NaN)")
         if self.actions.dtype == np.int8:
             if (self.actions < 0).any():
                 raise WireError("out_of_range", "negative action")
