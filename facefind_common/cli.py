@@ -42,6 +42,22 @@ def _oracle(args) -> int:
     return 0
 
 
+def _up(args) -> int:
+    from .up import UpConfig, run
+
+    cfg = UpConfig(rig=args.rig, actors=args.actors, env=args.env or ("mixed" if args.rig == "ptz" else "replay"),
+                   persons=args.persons, eval_persons=args.eval_persons, port=args.port, run_dir=args.run_dir,
+                   until_success=args.until_success, time_budget=args.time_budget, record=not args.no_record,
+                   bridge=not args.no_bridge, learner_args=[x for s in (args.set or []) for x in ("--set", s)])
+    return run(cfg)
+
+
+# Services also run as `facefind <service> ...`: the arguments go to the service unchanged.
+SERVICES = {"actor": "services.actor.__main__", "learner": "services.learner.learner",
+            "recorder": "services.recorder.__main__", "bridge": "services.ptz_bridge.__main__",
+            "camera-emulator": "services.ptz_bridge.emulator", "router": "facefind_common.bus"}
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="facefind", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -62,6 +78,32 @@ def build_parser() -> argparse.ArgumentParser:
     o = sub.add_parser("oracle", help="BFS optimal steps from every start of a capture")
     o.add_argument("dataset", type=Path)
     o.set_defaults(func=_oracle)
+    u = sub.add_parser("up", help="start the whole system on loopback (the embedded default)")
+    u.add_argument("--rig", choices=["arm", "ptz"], default="ptz")
+    u.add_argument("--actors", type=int, default=2)
+    u.add_argument("--env", choices=["mixed", "replay", "sim"], default=None,
+                   help="actor envs (default: ptz mixed live-sim + replay, arm replay)")
+    u.add_argument("--persons", default="0")
+    u.add_argument("--eval-persons", default=None)
+    u.add_argument("--port", type=int, default=7447)
+    u.add_argument("--run-dir", type=Path, default=None)
+    u.add_argument("--until-success", type=float, default=None)
+    u.add_argument("--time-budget", type=float, default=None, metavar="SECONDS")
+    u.add_argument("--no-record", action="store_true", help="do not start the MCAP recorder")
+    u.add_argument("--no-bridge", action="store_true", help="ptz: do not start the camera emulator and bridge")
+    u.add_argument("--set", action="append", metavar="KEY=VALUE", help="learner DQNConfig override")
+    u.set_defaults(func=_up)
+
+    for name in SERVICES:
+        sp = sub.add_parser(name, help=f"run the {name} service (arguments pass through; see {name} --help)",
+                            add_help=False)
+        sp.add_argument("service_args", nargs=argparse.REMAINDER)
+        sp.set_defaults(func=lambda a, name=name: _service(name, a.service_args))
+
+    from .report import add_report_parser
+
+    add_report_parser(sub)
+
     t = sub.add_parser("train", help="single-process DQN training (the reference loop)")
     t.add_argument("--rig", choices=["arm", "ptz"], default="arm")
     t.add_argument("--env", choices=["replay", "sim"], default="replay", help="replay a capture or render live")
@@ -75,6 +117,12 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--resume", type=Path, default=None, metavar="RUN_DIR", help="continue a run from its checkpoint")
     t.set_defaults(func=lambda a: __import__("facefind_common.train", fromlist=["run"]).run(a))
     return p
+
+
+def _service(name: str, argv: list[str]) -> int:
+    import importlib
+
+    return int(importlib.import_module(SERVICES[name]).main(argv) or 0)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -15,6 +15,7 @@ import json
 import time
 from pathlib import Path
 
+from . import bus, wire
 from .dqn import DQNConfig
 from .evaluate import evaluate, probe_start_ids, probe_states
 
@@ -43,8 +44,9 @@ def parse_overrides(pairs: list[str]) -> dict:
     return out
 
 
-def make_eval_fn(eval_env, episodes: int = 100, seed: int = 1234, log=None):
-    """The paper's protocol plus the Fig 7 probe Q-values, on a fixed set of held-out starts."""
+def make_eval_fn(eval_env, episodes: int = 100, seed: int = 1234, log=None, record=None):
+    """The paper's protocol plus the Fig 7 probe Q-values, on a fixed set of held-out starts.
+    `record(EvalResult)` gets the same message the distributed evaluator publishes."""
     probes = probe_start_ids(eval_env)
     probe_obs = probe_states(eval_env, probes)
 
@@ -54,6 +56,11 @@ def make_eval_fn(eval_env, episodes: int = 100, seed: int = 1234, log=None):
         out = {**res.summary(), "probe_q": q[:, :2].tolist(), "probe_ids": probes.tolist()}
         if log is not None:
             log({"kind": "eval", **out, "time": time.time()})
+        if record is not None:
+            record(wire.EvalResult(iteration=res.iteration, avg_steps=res.avg_steps, avg_reward=res.avg_reward,
+                                   success_rate=res.success_rate, n_episodes=res.episodes,
+                                   optimality_gap=res.gap if res.gap is not None else float("nan"),
+                                   q_values=q.astype("float32")))
         return out
 
     return eval_fn
@@ -115,6 +122,12 @@ def run(args) -> int:
     eval_env = make_replay_env(dataset, persons=list(eval_persons or persons))
 
     log = MetricsLog(run_dir / "metrics.jsonl")
+    # The same messages the distributed learner and evaluator publish, so `facefind report` reads both.
+    from .mcaplog import McapLogWriter
+
+    rig = env_desc["rig"]
+    recording = McapLogWriter(run_dir / "recording", wire.SCHEMAS)
+    stats_topic, eval_topic = bus.stats_key(rig, "learner"), bus.eval_key(rig)
     bar = tqdm(total=cfg.total_env_steps, desc="train", unit="step", dynamic_ncols=True)
     last_eval: dict = {}
     t0 = time.perf_counter()
@@ -124,6 +137,8 @@ def run(args) -> int:
             last_eval.update(stats["eval"])
         else:
             log({"kind": "progress", **stats, "time": time.time(), "wall_s": time.perf_counter() - t0})
+            values = {k: v for k, v in stats.items() if isinstance(v, (int, float))}
+            recording.write(stats_topic, wire.Stats(component="learner", values=values).encode())
         bar.n = stats["env_steps"]
         post = {"upd/s": f"{stats['updates_per_s']:.0f}", "eps": f"{stats['epsilon']:.2f}",
                 "loss": f"{stats['loss']:.4f}"}
@@ -134,7 +149,8 @@ def run(args) -> int:
         if args.until_success and last_eval.get("success_rate", 0) >= args.until_success:
             raise _ReachedLevel
 
-    eval_fn = make_eval_fn(eval_env, log=lambda row: log({**row, "wall_s": time.perf_counter() - t0}))
+    eval_fn = make_eval_fn(eval_env, log=lambda row: log({**row, "wall_s": time.perf_counter() - t0}),
+                           record=lambda msg: recording.write(eval_topic, msg.encode()))
     try:
         result = train(env, cfg, eval_fn=eval_fn, on_progress=on_progress, checkpoint_dir=run_dir / "checkpoint",
                        resume=bool(args.resume))
@@ -144,6 +160,7 @@ def run(args) -> int:
     finally:
         bar.close()
         log.close()
+        recording.close()
     wall = time.perf_counter() - t0
     print(f"run folder: {run_dir}  wall {wall:.0f} s")
     if final:

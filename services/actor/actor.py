@@ -1,0 +1,304 @@
+"""The actor: runs episodes of a facefind env with the newest weights it has, and ships the experience.
+
+One loop: act epsilon-greedily, step the env, cut the episode into Transitions segments, publish them with
+EpisodeStats, poll for newer weights between steps (a RingChannel(1) subscriber: never blocks, never queues
+stale weights), and publish Stats every couple of seconds.
+
+Learner away: Zenoh drops a put that no subscriber wants, so the actor watches the learner's liveliness
+token and, while it is absent, keeps its segments in a bounded buffer that DROPS THE OLDEST (counted as
+`dropped_segments`); the buffer is flushed when the learner is back. Experience is never paused for.
+
+The same loop runs as the evaluator (`--evaluate`): greedy, on the held-out starts, the paper's protocol
+every `eval_every` weights versions, publishing EvalResult instead of transitions.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from facefind_common import bus, wire
+from facefind_common.dqn import apex_epsilon, linear_epsilon
+from facefind_common.network import QNetwork, fingerprint
+from facefind_common.replay import SegmentBuilder
+
+
+@dataclass
+class ActorConfig:
+    rig: str = "arm"
+    actor_id: str = "actor-0"
+    env: str = "replay"  # replay | sim | corridor (tests)
+    dataset: str | None = None
+    persons: str = "0"
+    connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+    mode: str = "client"
+    index: int = 0  # this actor's index among n_actors (Ape-X epsilon)
+    n_actors: int = 1
+    epsilon: str = "apex"  # apex | linear | a fixed float
+    eps_decay_updates: int = 12_500  # linear: decay over the learner's first updates (weights versions)
+    segment_len: int = 20  # publish every k steps at most; episodes are <= 20 steps, so one per episode
+    buffer_segments: int = 2_000  # bounded buffer while the learner is away (drop oldest)
+    stats_every_s: float = 2.0
+    seed: int = 0
+    max_episodes: int | None = None  # for tests and benchmarks
+    torch_threads: int = 1
+
+
+def build_env(rig: str, env: str, dataset: str | None, persons: str):
+    from facefind_common.capture import parse_persons
+    from facefind_common.envs import make_replay_env, make_sim_env
+    from facefind_common.train import default_capture
+
+    if env == "corridor":  # the tiny test env (facefind_common.testenv): end-to-end tests without the sim
+        from facefind_common.testenv import CorridorEnv
+
+        return CorridorEnv()
+    ids = parse_persons(persons)
+    if env == "sim":
+        return make_sim_env(rig, ids)
+    return make_replay_env(dataset or default_capture(rig, ids), rig=rig, persons=list(ids))
+
+
+class Policy:
+    """The online network as the actor holds it: swapped in place when newer weights arrive."""
+
+    def __init__(self):
+        self.net = QNetwork().eval()
+        self.arch = fingerprint(self.net)
+        self.version = wire.NO_WEIGHTS
+        self.run: str | None = None
+        self.refused = 0
+
+    def load(self, weights: wire.Weights) -> bool:
+        if weights.arch != self.arch:
+            self.refused += 1  # weights of another architecture: keep acting with what we have
+            return False
+        self.net.load_state_dict(weights.state_dict())
+        self.version, self.run = weights.version, weights.run
+        return True
+
+    def q_values(self, obs: np.ndarray) -> np.ndarray:
+        with torch.inference_mode():
+            return self.net(torch.from_numpy(np.ascontiguousarray(obs))).numpy()
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        return self.q_values(obs).argmax(axis=1)
+
+
+def epsilon_for(cfg: ActorConfig, version: int) -> float:
+    if cfg.epsilon == "apex":
+        return apex_epsilon(cfg.index, cfg.n_actors) if cfg.n_actors > 1 else 0.4
+    if cfg.epsilon == "linear":
+        from facefind_common.dqn import DQNConfig
+
+        return linear_epsilon(max(version, 0), DQNConfig(eps_decay_steps=cfg.eps_decay_updates))
+    return float(cfg.epsilon)
+
+
+class Actor:
+    def __init__(self, cfg: ActorConfig, session, env=None):
+        self.cfg = cfg
+        torch.set_num_threads(cfg.torch_threads)  # several actors share the cores with the learner
+        self.session = session
+        self.env = env if env is not None else build_env(cfg.rig, cfg.env, cfg.dataset, cfg.persons)
+        self.policy = Policy()
+        self.counter = wire.DecodeCounter()
+        self.weights = bus.WeightsSubscriber(session, cfg.rig, counter=self.counter)
+        self.pub_transitions = bus.declare_publisher(session, bus.transitions_key(cfg.rig, cfg.actor_id))
+        self.pub_episodes = bus.declare_publisher(session, bus.episodes_key(cfg.rig, cfg.actor_id))
+        self.pub_stats = bus.declare_publisher(session, bus.stats_key(cfg.rig, cfg.actor_id))
+        self.token = bus.declare_alive(session, cfg.rig, cfg.actor_id)
+        self.members = bus.Membership(session, cfg.rig)
+        self.control = [bus.Inbox(session, key, capacity=16, expect=wire.Control, counter=self.counter)
+                        for key in (bus.control_key(cfg.rig), bus.control_key(cfg.rig, cfg.actor_id))]
+        # The learner's ingest credit (module doc of services.learner): stay within our share of it.
+        self.learner_stats = bus.Inbox(session, bus.stats_key(cfg.rig, "learner"), capacity=8, expect=wire.Stats,
+                                       counter=self.counter)
+        self.credit: float | None = None
+        self.steps_since_credit = 0
+        self.throttled_s = 0.0
+        self.stop = threading.Event()
+        self.buffer: deque[bytes] = deque(maxlen=cfg.buffer_segments)
+        self.rng = np.random.default_rng(cfg.seed + 7919 * cfg.index)
+        self.env_steps = 0
+        self.episodes = 0
+        self.dropped_segments = 0
+        self.published_segments = 0
+        self.weight_swaps = 0
+        self._fetch: threading.Thread | None = None
+        self._fetched: wire.Weights | None = None
+
+    # -- weights: never block the loop; at most one fetch in flight ------------------------------------------
+    def _maybe_fetch(self) -> None:
+        if self.policy.version != wire.NO_WEIGHTS or (self._fetch and self._fetch.is_alive()):
+            return
+
+        def fetch():
+            self._fetched = bus.fetch_latest_weights(self.session, self.cfg.rig, timeout=1.0, counter=self.counter)
+
+        self._fetch = threading.Thread(target=fetch, daemon=True)
+        self._fetch.start()
+
+    def poll_weights(self) -> None:
+        new = self.weights.poll()
+        if new is None and self._fetched is not None:
+            new, self._fetched = self.weights.offer(self._fetched), None
+        if new is not None and self.policy.load(new):
+            self.weight_swaps += 1
+        self._maybe_fetch()
+
+    # -- publishing --------------------------------------------------------------------------------------------
+    def learner_present(self) -> bool:
+        return "learner" in self.members.live
+
+    def ship(self, payload: bytes) -> None:
+        if self.learner_present():
+            while self.buffer:
+                self.pub_transitions.put(self.buffer.popleft())
+                self.published_segments += 1
+            self.pub_transitions.put(payload)
+            self.published_segments += 1
+        else:
+            if len(self.buffer) == self.buffer.maxlen:
+                self.dropped_segments += 1
+            self.buffer.append(payload)
+
+    def segment_message(self, seg, episode: int, first_step: int, poses) -> bytes:
+        return wire.Transitions(
+            rig=self.cfg.rig, actor=self.cfg.actor_id, run=self.policy.run, episode=episode, first_step=first_step,
+            frames=seg.frames.reshape(len(seg.frames), 84, 84), actions=seg.actions.astype(np.uint8),
+            rewards=seg.rewards,
+            terminated=seg.terminated, truncated=seg.truncated, weights_version=seg.weights_version,
+            poses=np.asarray(poses, np.float32) if len(poses[0]) else None, real=False,
+        ).encode()
+
+    def stats(self, rate: float) -> dict:
+        return {"env_steps": self.env_steps, "episodes": self.episodes, "env_steps_per_s": rate,
+                "epsilon": epsilon_for(self.cfg, self.policy.version), "weights_version": self.policy.version,
+                "weight_swaps": self.weight_swaps, "buffered_segments": len(self.buffer),
+                "dropped_segments": self.dropped_segments, "published_segments": self.published_segments,
+                "refused_weights": self.policy.refused, "learner_present": self.learner_present(),
+                "throttled_s": self.throttled_s,
+                **self.counter.snapshot()}
+
+    def throttled(self) -> bool:
+        """True while this actor is ahead of what the learner can use (replay env actors are fast)."""
+        for msg in self.learner_stats.drain():
+            v = msg.values
+            if "wanted_transitions" in v and "inserted" in v:
+                share = max(1, int(v.get("actors_live", 1)) or 1)
+                self.credit = (float(v["wanted_transitions"]) - float(v["inserted"])) / share
+                self.steps_since_credit = 0
+        if self.credit is None or not self.learner_present():
+            return False
+        return self.steps_since_credit >= self.credit
+
+    def handle_control(self) -> None:
+        for msg in (m for inbox in self.control for m in inbox.drain()):
+            if msg.command == "stop":
+                self.stop.set()
+
+    # -- the loop ------------------------------------------------------------------------------------------------
+    def run(self) -> None:
+        cfg = self.cfg
+        builder = SegmentBuilder(cfg.segment_len)
+        obs, info = self.env.reset(seed=int(self.rng.integers(2**31)))
+        builder.start(obs)
+        poses, first_step, t_in_episode, ep_return = [info.get("pose", ())], 0, 0, 0.0
+        start_pose = info.get("pose", ())
+        last_stats, steps_at_stats = time.monotonic(), 0
+        while not self.stop.is_set():
+            self.poll_weights()
+            if self.throttled():
+                t = time.monotonic()
+                self.stop.wait(0.005)
+                self.throttled_s += time.monotonic() - t
+                continue
+            eps = epsilon_for(cfg, self.policy.version)
+            if self.rng.random() < eps:
+                action = int(self.rng.integers(8))
+            else:
+                action = int(self.policy.act(obs[None])[0])
+            obs, reward, terminated, truncated, info = self.env.step(action)
+            self.env_steps += 1
+            self.steps_since_credit += 1
+            t_in_episode += 1
+            ep_return += float(reward)
+            poses.append(info.get("pose", ()))
+            seg = builder.step(action, reward, obs, terminated, truncated, weights_version=self.policy.version)
+            if seg is not None:
+                self.ship(self.segment_message(seg, self.episodes, first_step, poses))
+                first_step, poses = t_in_episode, poses[-1:]
+            if terminated or truncated:
+                self.pub_episodes.put(wire.EpisodeStats(
+                    rig=cfg.rig, actor=cfg.actor_id, episode=self.episodes, steps=t_in_episode,
+                    episode_return=ep_return, success=bool(info["success"]), epsilon=eps,
+                    weights_version=self.policy.version, start_pose=tuple(start_pose)).encode())
+                self.episodes += 1
+                if cfg.max_episodes is not None and self.episodes >= cfg.max_episodes:
+                    break
+                obs, info = self.env.reset()
+                builder.start(obs)
+                start_pose = info.get("pose", ())
+                poses, first_step, t_in_episode, ep_return = [start_pose], 0, 0, 0.0
+                self.handle_control()
+            now = time.monotonic()
+            if now - last_stats >= cfg.stats_every_s:
+                rate = (self.env_steps - steps_at_stats) / (now - last_stats)
+                self.pub_stats.put(wire.Stats(component=cfg.actor_id, values=self.stats(rate)).encode())
+                last_stats, steps_at_stats = now, self.env_steps
+
+    def close(self) -> None:
+        for x in (*self.control, self.learner_stats, self.members, self.weights):
+            x.close()
+        for p in (self.pub_transitions, self.pub_episodes, self.pub_stats):
+            p.undeclare()
+        self.token.undeclare()
+        self.env.close()
+
+
+def parse_args(argv=None) -> tuple[ActorConfig, argparse.Namespace]:
+    p = argparse.ArgumentParser(prog="python -m services.actor", description=__doc__.splitlines()[0])
+    d = ActorConfig()
+    p.add_argument("--rig", choices=["arm", "ptz"], default=d.rig)
+    p.add_argument("--id", dest="actor_id", default=None, help="unique component id (default actor-<index>)")
+    p.add_argument("--env", choices=["replay", "sim", "corridor"], default=d.env)
+    p.add_argument("--dataset", default=None, help="capture .mcap for replay (default: captured on first use)")
+    p.add_argument("--persons", default=d.persons)
+    p.add_argument("--connect", action="append", default=None, help="Zenoh endpoint (default tcp/127.0.0.1:7447)")
+    p.add_argument("--mode", choices=["client", "peer"], default=d.mode)
+    p.add_argument("--index", type=int, default=d.index)
+    p.add_argument("--n-actors", type=int, default=d.n_actors)
+    p.add_argument("--epsilon", default=d.epsilon, help="apex | linear | a fixed value in [0, 1]")
+    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--max-episodes", type=int, default=None)
+    p.add_argument("--evaluate", action="store_true", help="run as the evaluator (greedy, held-out starts)")
+    p.add_argument("--eval-every", type=int, default=5000, help="evaluator: every this many weights versions")
+    p.add_argument("--eval-persons", default=None, help="evaluator: held-out persons (default: --persons)")
+    p.add_argument("--episodes", type=int, default=100, help="evaluator: episodes per evaluation")
+    a = p.parse_args(argv)
+    if a.epsilon not in ("apex", "linear"):
+        try:
+            if not 0.0 <= float(a.epsilon) <= 1.0:
+                raise ValueError
+        except ValueError:
+            p.error(f"--epsilon must be apex, linear or a number in [0, 1], got {a.epsilon!r}")
+    if not 0 <= a.index < max(a.n_actors, 1):
+        p.error(f"--index {a.index} must lie in 0..{a.n_actors - 1}")
+    cfg = ActorConfig(rig=a.rig, actor_id=a.actor_id or ("evaluator" if a.evaluate else f"actor-{a.index}"),
+                      env=a.env, dataset=a.dataset, persons=a.persons,
+                      connect=tuple(a.connect or ActorConfig.connect), mode=a.mode, index=a.index,
+                      n_actors=a.n_actors, epsilon=a.epsilon, seed=a.seed, max_episodes=a.max_episodes)
+    return cfg, a
+
+
+def install_stop_handlers(stop: threading.Event) -> None:
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())

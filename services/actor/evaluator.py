@@ -1,0 +1,70 @@
+"""The evaluator: a greedy actor on the held-out starts that runs the paper's protocol (section 4.1).
+
+It watches the weights and, each time the version passes a multiple of `eval_every` (5000 updates in the
+paper), runs 100 greedy episodes from held-out starts of a capture (where the BFS oracle knows the optimum)
+and publishes an EvalResult with the Fig 7 probe Q-values.
+"""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import torch
+
+from facefind_common import bus, wire
+from facefind_common.evaluate import evaluate, probe_start_ids, probe_states
+
+from .actor import Policy
+
+
+class Evaluator:
+    def __init__(self, session, rig: str, env, *, eval_every: int = 5000, episodes: int = 100,
+                 component: str = "evaluator", seed: int = 1234):
+        torch.set_num_threads(1)
+        self.rig, self.env, self.eval_every, self.episodes, self.seed = rig, env, eval_every, episodes, seed
+        self.policy = Policy()
+        self.counter = wire.DecodeCounter()
+        self.weights = bus.WeightsSubscriber(session, rig, counter=self.counter)
+        self.pub_eval = bus.declare_publisher(session, bus.eval_key(rig))
+        self.pub_stats = bus.declare_publisher(session, bus.stats_key(rig, component))
+        self.token = bus.declare_alive(session, rig, component)
+        self.session = session
+        self.component = component
+        self.probes = probe_start_ids(env)
+        self.probe_obs = probe_states(env, self.probes)
+        self.next_milestone = 0  # evaluate the first weights seen at or past each multiple of eval_every
+        self.results: list[wire.EvalResult] = []
+        self.stop = threading.Event()
+
+    def evaluate_now(self) -> wire.EvalResult:
+        res = evaluate(self.env, self.policy.act, episodes=self.episodes, iteration=self.policy.version,
+                       seed=self.seed)
+        with_q = self.policy.q_values(self.probe_obs)
+        msg = wire.EvalResult(iteration=self.policy.version, avg_steps=res.avg_steps, avg_reward=res.avg_reward,
+                              success_rate=res.success_rate, optimality_gap=res.gap if res.gap else float("nan"),
+                              n_episodes=res.episodes, q_values=with_q.astype(np.float32))
+        self.pub_eval.put(msg.encode())
+        self.pub_stats.put(wire.Stats(component=self.component, values={
+            "iteration": res.iteration, "success_rate": res.success_rate, "avg_steps": res.avg_steps,
+            "avg_reward": res.avg_reward, "oracle_steps": res.oracle_steps or float("nan"),
+            "gap": res.gap or float("nan")}).encode())
+        self.results.append(msg)
+        return msg
+
+    def run(self) -> None:
+        while not self.stop.wait(0.05):
+            new = self.weights.poll() or self.weights.offer(
+                bus.fetch_latest_weights(self.session, self.rig, timeout=0.5, counter=self.counter)
+                if self.policy.version == wire.NO_WEIGHTS else None)
+            if new is None or not self.policy.load(new):
+                continue
+            if self.policy.version >= self.next_milestone:
+                self.evaluate_now()
+                self.next_milestone = (self.policy.version // self.eval_every + 1) * self.eval_every
+
+    def close(self) -> None:
+        self.weights.close()
+        self.pub_eval.undeclare()
+        self.pub_stats.undeclare()
+        self.token.undeclare()

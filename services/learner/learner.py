@@ -1,0 +1,259 @@
+"""The learner: Transitions from every actor into replay, DQN updates at a fixed replay ratio, weights out.
+
+One loop, never blocked by training for long (one update is milliseconds), so ingest keeps pace and no
+Zenoh BLOCK put ever waits near its 5 s limit:
+
+  drain the inbox -> replay;  while the replay ratio allows: sample, update;  every K updates publish the
+  weights;  every N updates and on SIGTERM checkpoint;  every second publish Stats (with the ingest credit).
+
+Replay ratio = samples drawn / transitions inserted (batch 32, one update per 4 env steps = 8, the
+single-process default), enforced here so that learning does not change with the number of actors. The
+learner also publishes `wanted_transitions`, the inserts it can use; actors throttle to their share, so on
+a shared machine they do not burn the cores the learner needs (with a live sim they never catch up anyway).
+
+Weights version = the update count; it continues across restarts. Each restart is a new incarnation of
+the run id (`<run>.<n>`), so actors holding a newer version from before a crash still take the resumed
+weights (a new run id replaces any version).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from facefind_common import bus, wire
+from facefind_common import checkpoint as ckpt
+from facefind_common.dqn import DQNConfig, DQNLearner, make_replay, priority_beta
+from facefind_common.replay import Segment, SegmentError
+
+
+@dataclass
+class LearnerConfig:
+    rig: str = "arm"
+    run_dir: Path = Path("runs/learner")
+    connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+    mode: str = "client"
+    replay_ratio: float = 8.0  # samples per inserted transition (batch 32 / update_every 4)
+    publish_every: int = 100  # updates between weights messages (divides the evaluator's 5000)
+    checkpoint_every: int = 5_000
+    stats_every_s: float = 0.25  # also the actors' throttle signal
+    weights_dtype: str = "float32"
+    max_updates: int | None = None
+    inbox_capacity: int = 4096  # segments; ~20 transitions each
+    dqn: DQNConfig = field(default_factory=DQNConfig)
+
+
+class Learner:
+    def __init__(self, cfg: LearnerConfig, session):
+        self.cfg = cfg
+        torch.set_num_threads(cfg.dqn.torch_threads)
+        torch.manual_seed(cfg.dqn.seed)
+        self.rng = np.random.default_rng(cfg.dqn.seed)
+        self.dqn = DQNLearner(cfg.dqn)
+        self.replay = make_replay(cfg.dqn)
+        self.counters = {"env_steps": 0, "episodes": 0, "incarnation": 0}
+        ckpt_dir = cfg.run_dir / "checkpoint"
+        if ckpt.checkpoint_path(ckpt_dir).exists():
+            self.counters.update(ckpt.load(ckpt_dir, self.dqn, cfg.dqn.to_dict(), DQNConfig.RESUME_MUTABLE, self.rng))
+            self.counters["incarnation"] = int(self.counters.get("incarnation", 0)) + 1
+            print(f"learner: resumed {ckpt_dir} at update {self.dqn.updates}", flush=True)
+        self.run_id = f"{_run_name(cfg.run_dir)}.{self.counters['incarnation']}"
+        self.counter = wire.DecodeCounter()
+        self.inbox = bus.Inbox(session, bus.transitions_key(cfg.rig), capacity=cfg.inbox_capacity,
+                               expect=wire.Transitions, counter=self.counter)
+        self.episodes_inbox = bus.Inbox(session, bus.episodes_key(cfg.rig), capacity=1024,
+                                        expect=wire.EpisodeStats, counter=self.counter)
+        self.control = [bus.Inbox(session, key, capacity=16, expect=wire.Control, counter=self.counter)
+                        for key in (bus.control_key(cfg.rig), bus.control_key(cfg.rig, "learner"))]
+        self.weights_pub = bus.WeightsPublisher(session, cfg.rig)
+        self.stats_pub = bus.declare_publisher(session, bus.stats_key(cfg.rig, "learner"))
+        self.members = bus.Membership(session, cfg.rig, on_change=self._on_member)
+        self.token = bus.declare_alive(session, cfg.rig, "learner")
+        self.stop = threading.Event()
+        self.inserted = 0  # this incarnation
+        self.updates_here = 0
+        self.refused: dict[str, int] = {}
+        self.staleness: list[int] = []
+        self.last: dict = {}
+        self.recent_success: list[float] = []
+
+    def _on_member(self, event: bus.MemberEvent) -> None:
+        print(f"learner: {'joined' if event.joined else 'LEFT'}: {event.component}", flush=True)
+
+    # -- ingest ------------------------------------------------------------------------------------------------
+    def ingest(self, msg: wire.Transitions) -> None:
+        if msg.rig != self.cfg.rig or msg.n_actions != self.cfg.dqn.n_actions:
+            reason = "wrong_rig" if msg.rig != self.cfg.rig else "wrong_action_space"
+            self.refused[reason] = self.refused.get(reason, 0) + 1
+            return
+        try:
+            self.replay.add_segment(Segment(msg.frames, msg.actions, msg.rewards, msg.terminated, msg.truncated,
+                                            msg.weights_version, msg.priorities))
+        except SegmentError:
+            self.refused["bad_segment"] = self.refused.get("bad_segment", 0) + 1
+            return
+        self.inserted += msg.n_steps
+        self.counters["env_steps"] += msg.n_steps
+        acted = msg.weights_version[msg.weights_version >= 0]
+        if acted.size:
+            self.staleness.append(int(self.dqn.updates - acted.mean()))
+
+    def drain(self, timeout: float) -> int:
+        n = 0
+        first = self.inbox.get(timeout)
+        while first is not None:
+            self.ingest(first)
+            n += 1
+            if n >= 256:
+                break
+            first = self.inbox.get(0)
+        for ep in self.episodes_inbox.drain():
+            self.counters["episodes"] += 1
+            self.recent_success = (self.recent_success + [float(ep.success)])[-100:]
+        for c in (m for inbox in self.control for m in inbox.drain()):
+            if c.command == "stop":
+                self.stop.set()
+            elif c.command == "checkpoint":
+                self.save()
+        return n
+
+    # -- learning ----------------------------------------------------------------------------------------------
+    def update_budget(self) -> int:
+        """Updates allowed now by the replay ratio (this incarnation's inserts)."""
+        if len(self.replay) < self.cfg.dqn.learning_starts:
+            return 0
+        return int(self.inserted * self.cfg.replay_ratio / self.cfg.dqn.batch_size) - self.updates_here
+
+    def wanted_transitions(self) -> int:
+        """Inserts this learner can use in the next second or so: the actors' throttle."""
+        lookahead = self.cfg.publish_every * 4
+        return max(self.cfg.dqn.learning_starts,
+                   int((self.updates_here + lookahead) * self.cfg.dqn.batch_size / self.cfg.replay_ratio))
+
+    def update(self) -> None:
+        cfg = self.cfg.dqn
+        batch = self.replay.sample(cfg.batch_size, self.rng, beta=priority_beta(self.counters["env_steps"], cfg))
+        self.last = self.dqn.update(batch)
+        if cfg.prioritized:
+            self.replay.update_priorities(batch.indices, self.last["td_abs"], batch.stamps)
+        self.updates_here += 1
+        if self.dqn.updates % self.cfg.publish_every == 0:
+            self.publish_weights()
+        if self.dqn.updates % self.cfg.checkpoint_every == 0:
+            self.save()
+
+    def publish_weights(self) -> None:
+        self.weights_pub.publish(wire.Weights.from_state_dict(
+            self.dqn.online.state_dict(), version=self.dqn.updates, run=self.run_id, dtype=self.cfg.weights_dtype))
+
+    def save(self) -> None:
+        ckpt.save(self.cfg.run_dir / "checkpoint", self.dqn, self.cfg.dqn.to_dict(), self.counters, self.rng)
+
+    def stats(self, dt: float, ingested: int, updates: int) -> dict:
+        sampled = self.updates_here * self.cfg.dqn.batch_size
+        live = sorted(c for c in self.members.live if c.startswith("actor") or c.startswith("bridge"))
+        values = {
+            "updates": self.dqn.updates, "updates_per_s": updates / dt, "ingest_per_s": ingested / dt,
+            "replay_size": len(self.replay), "replay_bytes": self.replay.nbytes,
+            "replay_ratio": sampled / self.inserted if self.inserted else 0.0,
+            "replay_ratio_target": self.cfg.replay_ratio, "env_steps": self.counters["env_steps"],
+            "episodes": self.counters["episodes"], "wanted_transitions": self.wanted_transitions(),
+            "inserted": self.inserted, "staleness": float(np.mean(self.staleness)) if self.staleness else 0.0,
+            "loss": self.last.get("loss", float("nan")), "mean_q": self.last.get("mean_q", float("nan")),
+            "actor_success_100": float(np.mean(self.recent_success)) if self.recent_success else float("nan"),
+            "actors_live": len(live), "actors": ",".join(live)[:200], "run": self.run_id,
+            **self.counter.snapshot(), **{f"refused/{k}": v for k, v in self.refused.items()},
+        }
+        self.staleness.clear()
+        return values
+
+    def run(self) -> None:
+        self.publish_weights()  # version = updates so far: actors and the evaluator start from it
+        last_stats = time.monotonic()
+        ingested0, updates0 = self.inserted, self.updates_here
+        while not self.stop.is_set():
+            budget = self.update_budget()
+            self.drain(0.0 if budget > 0 else 0.02)
+            for _ in range(min(max(budget, 0), 8)):  # a few updates, then look at the inbox again
+                self.update()
+            if self.cfg.max_updates is not None and self.dqn.updates >= self.cfg.max_updates:
+                break
+            now = time.monotonic()
+            if now - last_stats >= self.cfg.stats_every_s:
+                values = self.stats(now - last_stats, self.inserted - ingested0, self.updates_here - updates0)
+                self.stats_pub.put(wire.Stats(component="learner", values=values).encode())
+                last_stats, ingested0, updates0 = now, self.inserted, self.updates_here
+        self.save()
+        self.publish_weights()
+
+    def close(self) -> None:
+        for x in (self.inbox, self.episodes_inbox, *self.control, self.members, self.weights_pub):
+            x.close()
+        self.stats_pub.undeclare()
+        self.token.undeclare()
+
+
+def _run_name(run_dir: Path) -> str:
+    import re
+
+    name = re.sub(r"[^A-Za-z0-9_.\-]", "-", Path(run_dir).resolve().name)[:48]
+    return name if name and name[0].isalnum() else f"run{name}"
+
+
+def parse_args(argv=None) -> LearnerConfig:
+    from facefind_common.train import parse_overrides
+
+    p = argparse.ArgumentParser(prog="python -m services.learner", description=__doc__.splitlines()[0])
+    d = LearnerConfig()
+    p.add_argument("--rig", choices=["arm", "ptz"], default=d.rig)
+    p.add_argument("--run-dir", type=Path, default=d.run_dir, help="checkpoints live here; resumes if present")
+    p.add_argument("--connect", action="append", default=None)
+    p.add_argument("--mode", choices=["client", "peer"], default=d.mode)
+    p.add_argument("--replay-ratio", type=float, default=d.replay_ratio)
+    p.add_argument("--publish-every", type=int, default=d.publish_every)
+    p.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every)
+    p.add_argument("--weights-dtype", choices=["float32", "float16"], default=d.weights_dtype)
+    p.add_argument("--max-updates", type=int, default=None)
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a DQNConfig field")
+    a = p.parse_args(argv)
+    if a.replay_ratio <= 0:
+        p.error("--replay-ratio must be > 0")
+    if a.publish_every < 1 or a.checkpoint_every < 1:
+        p.error("--publish-every and --checkpoint-every must be >= 1")
+    try:
+        dqn = DQNConfig(**parse_overrides(a.set or []))
+    except ValueError as e:
+        p.error(str(e))
+    return LearnerConfig(rig=a.rig, run_dir=a.run_dir, connect=tuple(a.connect or d.connect), mode=a.mode,
+                         replay_ratio=a.replay_ratio, publish_every=a.publish_every,
+                         checkpoint_every=a.checkpoint_every, weights_dtype=a.weights_dtype,
+                         max_updates=a.max_updates, dqn=dqn)
+
+
+def main(argv=None) -> int:
+    cfg = parse_args(argv)
+    cfg.run_dir.mkdir(parents=True, exist_ok=True)
+    (cfg.run_dir / "learner.json").write_text(json.dumps(
+        {**{k: str(v) for k, v in cfg.__dict__.items() if k != "dqn"}, "dqn": cfg.dqn.to_dict()}, indent=2))
+    with bus.open_session(cfg.mode, connect=cfg.connect) as session:
+        learner = Learner(cfg, session)
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: learner.stop.set())
+        try:
+            learner.run()
+        finally:
+            learner.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
