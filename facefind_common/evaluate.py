@@ -62,7 +62,7 @@ def evaluate(env, act: Callable[[np.ndarray], np.ndarray], *, episodes: int = 10
         else:
             o, info = e.reset(seed=seed + i, options={"split": "eval"})
         obs.append(o)
-        chosen.append(int(info["start_id"]))
+        chosen.append(int(info.get("start_id", starts[i] if starts is not None else -1)))
     steps = np.zeros(n, np.int64)
     returns = np.zeros(n)
     success = np.zeros(n, bool)
@@ -100,7 +100,9 @@ def probe_start_ids(env) -> np.ndarray:
     """Fig 7's probe states. Arm: the 21 poses y = -0.5..0.5 step 0.05 at z = 0.2, theta = 0 (scene 0).
     PTZ (our analogue): the 26 pan positions at the tilt row with the most detected faces."""
     base = env.unwrapped
-    g = base.grid
+    g = getattr(base, "grid", None)
+    if g is None:  # a test env without a pose grid: its held-out starts
+        return np.asarray(base.start_ids("eval"))[:21]
     if g.rig == "arm":
         z = int(round((0.2 - g.axes[1].start) / g.axes[1].step))
         th = int(round((0.0 - g.axes[2].start) / g.axes[2].step))
