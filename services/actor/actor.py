@@ -182,6 +182,7 @@ class Actor:
     def stats(self, rate: float) -> dict:
         return {"env_steps": self.env_steps, "episodes": self.episodes, "env_steps_per_s": rate,
                 "epsilon": epsilon_for(self.cfg, self.policy.version), "weights_version": self.policy.version,
+                "weights_run": self.policy.run or "",
                 "weight_swaps": self.weight_swaps, "buffered_segments": len(self.buffer),
                 "dropped_segments": self.dropped_segments, "published_segments": self.published_segments,
                 "refused_weights": self.policy.refused, "learner_present": self.learner_present(),

@@ -1,0 +1,322 @@
+"""DQN (paper section 3): config, the learner's update step, epsilon schedules and the single-process loop.
+
+The update step (DQNLearner.update) is the one piece both the single-process `train` loop here and the
+distributed learner call: it takes a replay Batch and returns the loss, mean Q and |TD| for priorities.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from .mdp import N_ACTIONS
+from .network import QNetwork, fingerprint
+from .replay import Batch, ReplayBuffer, SegmentBuilder
+
+
+@dataclass(frozen=True)
+class DQNConfig:
+    """Every DQN hyperparameter. [paper] = given by the paper; [ours] = the paper does not say, our pick."""
+
+    # --- network / loss ---
+    n_actions: int = N_ACTIONS  # [paper] Table 1: 8 actions
+    dueling: bool = False  # [ours, off] Wang et al. 2016 head; the paper's net is the plain one (Fig. 3)
+    loss: str = "mse"  # [paper] squared TD error. "huber" [ours, off]: Mnih 2015's error clipping
+    gamma: float = 0.99  # [ours] Mnih 2015. Episodes are capped at 20 steps, so the horizon is short anyway
+    double_dqn: bool = False  # [ours, off] van Hasselt 2016: online net picks a', target net rates it
+    n_step: int = 1  # [ours, off at 1] paper: one-step (s, a, r, s'); Ape-X/Rainbow use 3
+    # --- optimiser ---
+    lr: float = 1e-4  # [ours] Adam at 1e-4 (CleanRL's Atari DQN); the paper names no optimiser
+    adam_eps: float = 1.5e-4  # [ours] Rainbow (Hessel 2018): a larger eps steadies Adam at batch 32
+    max_grad_norm: float | None = 10.0  # [ours] safety net (SB3 DQN); rewards lie in [-1, 1], rarely active
+    batch_size: int = 32  # [ours] Mnih 2015
+    # --- replay ---
+    replay_size: int = 50_000  # [ours] the paper's m is not given. 7x the arm's 6825 poses; 353 MB of frames
+    prioritized: bool = False  # [ours, off] paper: uniform replay. Schaul 2016 / Ape-X proportional variant
+    priority_alpha: float = 0.6  # [ours] Schaul 2016 proportional
+    priority_beta0: float = 0.4  # [ours] Schaul 2016; annealed linearly to 1 over total_env_steps
+    priority_eps: float = 1e-6  # [ours] keeps zero-error transitions sampleable
+    segment_len: int = 64  # [ours] longest segment; the paper's 20-step cap means one segment per episode
+    # --- schedule ---
+    total_env_steps: int = 200_000  # [ours] the paper gives no run length; 50k updates = 10 evaluations
+    learning_starts: int = 5_000  # [ours] replay transitions before the first update (Mnih: 50k of 1M)
+    update_every: int = 4  # [ours] env steps per update (Mnih 2015)
+    target_update_period: int = 1_000  # [paper: a target net] [ours: period] in updates; CleanRL's 1000
+    eps_start: float = 1.0  # [ours] Mnih 2015
+    eps_end: float = 0.05  # [ours] between Mnih's 0.1 and CleanRL's 0.01
+    eps_decay_steps: int = 50_000  # [ours] env steps: first quarter of training (CleanRL uses 10%-50%)
+    apex_eps: float = 0.4  # [ours] Ape-X per-actor epsilon base (Horgan 2018)
+    apex_alpha: float = 7.0  # [ours] Ape-X per-actor epsilon exponent (Horgan 2018)
+    # --- bookkeeping (may change on resume) ---
+    eval_every_updates: int = 5_000  # [paper] "we test the models per 5000 iterations" (iteration = update)
+    checkpoint_every_updates: int = 10_000  # [ours]
+    progress_every_steps: int = 1_000  # [ours] env steps between on_progress calls
+    torch_threads: int = 1  # [ours] bench/learner.py: 2 threads win only on an idle 2-core box, collapse 3x when shared
+    seed: int = 0  # [ours]
+
+    # Fields a resumed run may change: its length and its bookkeeping. Changing anything else (the
+    # objective, the optimiser, the replay) would make the resumed run a different experiment.
+    RESUME_MUTABLE = frozenset({"total_env_steps", "eval_every_updates", "checkpoint_every_updates",
+                                "progress_every_steps", "torch_threads"})
+
+    def __post_init__(self):
+        if self.loss not in ("mse", "huber"):
+            raise ValueError(f"loss must be 'mse' or 'huber', got {self.loss!r}")
+        if not 0.0 <= self.gamma <= 1.0:
+            raise ValueError(f"gamma must lie in [0, 1], got {self.gamma}")
+        for name in ("n_step", "batch_size", "replay_size", "update_every", "target_update_period",
+                     "segment_len", "torch_threads"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> DQNConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown DQNConfig fields: {sorted(unknown)}")
+        return cls(**d)
+
+
+def linear_epsilon(step: int, cfg: DQNConfig) -> float:
+    """eps_start -> eps_end linearly over eps_decay_steps env steps, then eps_end."""
+    frac = min(1.0, step / cfg.eps_decay_steps) if cfg.eps_decay_steps > 0 else 1.0
+    return cfg.eps_start + frac * (cfg.eps_end - cfg.eps_start)
+
+
+def apex_epsilon(i: int, n_actors: int, eps: float = 0.4, alpha: float = 7.0) -> float:
+    """Ape-X's fixed per-actor epsilon: eps_i = eps^(1 + alpha * i / (N - 1)), i = 0 .. N-1."""
+    if not 0 <= i < n_actors:
+        raise ValueError(f"actor index {i} outside 0..{n_actors - 1}")
+    return eps if n_actors == 1 else eps ** (1.0 + alpha * i / (n_actors - 1))
+
+
+def make_replay(cfg: DQNConfig) -> ReplayBuffer:
+    return ReplayBuffer(cfg.replay_size, n_step=cfg.n_step, gamma=cfg.gamma, prioritized=cfg.prioritized,
+                        alpha=cfg.priority_alpha, beta=cfg.priority_beta0, priority_eps=cfg.priority_eps,
+                        n_actions=cfg.n_actions)
+
+
+def priority_beta(env_steps: int, cfg: DQNConfig) -> float:
+    """Importance-sampling exponent, beta0 -> 1 linearly over the run (Schaul et al. 2016)."""
+    return cfg.priority_beta0 + (1.0 - cfg.priority_beta0) * min(1.0, env_steps / cfg.total_env_steps)
+
+
+class DQNLearner:
+    """Online and target Q-networks, the optimiser, and the update step.
+
+    `updates` counts optimiser steps; it is also the weights version actors see.
+    """
+
+    def __init__(self, cfg: DQNConfig, device: str | torch.device = "cpu"):
+        self.cfg = cfg
+        self.device = torch.device(device)
+        # channels_last: ~+24% updates per CPU second on CPU (bench/learner.py: 13.2 -> 16.3), same values.
+        self.online = QNetwork(cfg.n_actions, cfg.dueling).to(self.device, memory_format=torch.channels_last)
+        self.target = copy.deepcopy(self.online).requires_grad_(False)
+        self.optimizer = _adam(self.online.parameters(), cfg)
+        self.updates = 0
+
+    @property
+    def fingerprint(self) -> str:
+        return fingerprint(self.online)
+
+    def update(self, batch: Batch) -> dict:
+        """One gradient step on a replay batch; syncs the target every target_update_period updates.
+
+        Returns floats "loss", "mean_q" (batch mean of max_a Q(s, a), the curve of Mnih 2015 and the
+        paper's Fig. 5), "grad_norm" (before clipping; nan without clipping) and "td_abs" (B,) numpy, the
+        |TD errors| to use as priorities.
+        """
+        def t(a: np.ndarray, dtype: torch.dtype) -> torch.Tensor:  # zero-copy when dtype and device match
+            return torch.from_numpy(np.ascontiguousarray(a)).to(self.device, dtype)
+
+        return self.update_tensors(
+            t(batch.obs, torch.uint8), t(batch.actions, torch.int64), t(batch.rewards, torch.float32),
+            t(batch.next_obs, torch.uint8), t(batch.discount(self.cfg.gamma), torch.float32),
+            t(batch.is_weights, torch.float32),
+        )
+
+    def update_tensors(self, obs: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor,
+                       next_obs: torch.Tensor, discount: torch.Tensor, is_weights: torch.Tensor) -> dict:
+        """The update on tensors already on the device. discount = gamma^n' * (1 - terminated):
+        target = r + discount * max_a' Q_target(s', a'); truncated windows keep their discount (bootstrap)."""
+        with torch.no_grad():
+            q_next_all = self.target(next_obs)
+            if self.cfg.double_dqn:
+                best = self.online(next_obs).argmax(dim=1, keepdim=True)
+                q_next = q_next_all.gather(1, best).squeeze(1)
+            else:
+                q_next = q_next_all.max(dim=1).values
+            target = rewards + discount * q_next
+
+        q_all = self.online(obs)
+        q = q_all.gather(1, actions.unsqueeze(1)).squeeze(1)
+        td = q - target
+        # Huber: 0.5 td^2 inside |td| <= 1, linear outside (Mnih 2015's clipped error derivative).
+        huber = self.cfg.loss == "huber"
+        per_sample = F.smooth_l1_loss(q, target, reduction="none", beta=1.0) if huber else td.square()
+        loss = (is_weights * per_sample).mean()
+
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = float("nan")
+        if self.cfg.max_grad_norm is not None:
+            grad_norm = float(torch.nn.utils.clip_grad_norm_(self.online.parameters(), self.cfg.max_grad_norm))
+        self.optimizer.step()
+        self.updates += 1
+        if self.updates % self.cfg.target_update_period == 0:
+            self.sync_target()
+        return {"loss": float(loss.detach()), "mean_q": float(q_all.detach().max(dim=1).values.mean()),
+                "grad_norm": grad_norm,
+                "td_abs": td.detach().abs().cpu().numpy()}
+
+    def sync_target(self) -> None:
+        self.target.load_state_dict(self.online.state_dict())
+
+    def q_values(self, obs) -> np.ndarray:
+        """Q(s, .) for a batch of uint8 frames (numpy or torch), as numpy (N, n_actions)."""
+        with torch.inference_mode():
+            return self.online(_as_tensor(obs, self.device)).cpu().numpy()
+
+    def act(self, obs) -> np.ndarray:
+        """Greedy actions (N,) for a batch of uint8 frames."""
+        with torch.inference_mode():
+            return self.online(_as_tensor(obs, self.device)).argmax(dim=1).cpu().numpy()
+
+
+def _adam(params, cfg: DQNConfig) -> torch.optim.Adam:
+    # torch's default (foreach) Adam. fused=True measured 0 to +8% on CPU (noise level, bench/learner.py) and
+    # silently mis-applies optimiser state whose memory layout differs from its channels_last parameter.
+    return torch.optim.Adam(params, lr=cfg.lr, eps=cfg.adam_eps)
+
+
+def _as_tensor(obs, device: torch.device) -> torch.Tensor:
+    t = obs if isinstance(obs, torch.Tensor) else torch.from_numpy(np.ascontiguousarray(obs, dtype=np.uint8))
+    return t.to(device)
+
+
+def epsilon_greedy(learner: DQNLearner, obs: np.ndarray, eps: float, rng: np.random.Generator) -> int:
+    """One action for one frame: uniform with probability eps, else greedy (no forward pass then)."""
+    if rng.random() < eps:
+        return int(rng.integers(learner.cfg.n_actions))
+    return int(learner.act(obs[None])[0])
+
+
+# ---- the single-process loop ----------------------------------------------------------------------------
+
+EvalFn = Callable[[DQNLearner], dict]
+ProgressFn = Callable[[dict], None]
+
+
+@dataclass
+class TrainResult:
+    learner: DQNLearner
+    stats: dict  # the last progress stats (env_steps, updates, episodes, epsilon, loss, ...)
+    evals: list[dict]
+
+
+def train(env, cfg: DQNConfig, *, eval_fn: EvalFn | None = None, on_progress: ProgressFn | None = None,
+          checkpoint_dir: str | Path | None = None, resume: bool = False,
+          device: str | torch.device = "cpu") -> TrainResult:
+    """Train a DQN on a Gymnasium env that follows the facefind env contract.
+
+    eval_fn(learner) -> dict is called every eval_every_updates updates and at the end; each result (with
+    "updates" and "env_steps" added) goes to on_progress as stats["eval"] and into TrainResult.evals.
+    With checkpoint_dir, a checkpoint is written every checkpoint_every_updates updates and at the end;
+    resume=True continues from the one there (counters, weights, optimiser, RNG; the replay refills).
+    """
+    from . import checkpoint as ckpt  # checkpoint imports nothing from here; this keeps the graph acyclic
+
+    torch.set_num_threads(cfg.torch_threads)
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    learner = DQNLearner(cfg, device)
+    replay = make_replay(cfg)
+    counters = {"env_steps": 0, "episodes": 0}
+    if resume:
+        if checkpoint_dir is None:
+            raise ValueError("resume=True needs checkpoint_dir")
+        counters = ckpt.load(Path(checkpoint_dir), learner, cfg.to_dict(), cfg.RESUME_MUTABLE, rng)
+
+    builder = SegmentBuilder(cfg.segment_len)
+    recent_success: deque[float] = deque(maxlen=100)
+    recent_return: deque[float] = deque(maxlen=100)
+    evals: list[dict] = []
+    last: dict = {}
+    ep_return = 0.0
+    t0, steps0, updates0 = time.perf_counter(), counters["env_steps"], learner.updates
+
+    def stats(**extra) -> dict:
+        dt = max(time.perf_counter() - t0, 1e-9)
+        return {
+            "env_steps": counters["env_steps"], "updates": learner.updates, "episodes": counters["episodes"],
+            "epsilon": linear_epsilon(counters["env_steps"], cfg), "replay_size": len(replay),
+            "loss": last.get("loss", math.nan), "mean_q": last.get("mean_q", math.nan),
+            "success_rate_100": float(np.mean(recent_success)) if recent_success else math.nan,
+            "return_100": float(np.mean(recent_return)) if recent_return else math.nan,
+            "env_steps_per_s": (counters["env_steps"] - steps0) / dt,
+            "updates_per_s": (learner.updates - updates0) / dt, **extra,
+        }
+
+    def save() -> None:
+        if checkpoint_dir is not None:
+            ckpt.save(Path(checkpoint_dir), learner, cfg.to_dict(), counters, rng)
+
+    def run_eval() -> None:
+        if eval_fn is not None:
+            result = {"updates": learner.updates, "env_steps": counters["env_steps"], **eval_fn(learner)}
+            evals.append(result)
+            if on_progress is not None:
+                on_progress(stats(eval=result))
+
+    obs, _ = env.reset(seed=int(rng.integers(2**31)))
+    builder.start(obs)
+    while counters["env_steps"] < cfg.total_env_steps:
+        eps = linear_epsilon(counters["env_steps"], cfg)
+        action = epsilon_greedy(learner, obs, eps, rng)
+        next_obs, reward, terminated, truncated, info = env.step(action)
+        counters["env_steps"] += 1
+        ep_return += float(reward)
+        seg = builder.step(action, reward, next_obs, terminated, truncated, weights_version=learner.updates)
+        if seg is not None:
+            replay.add_segment(seg)
+        if terminated or truncated:
+            counters["episodes"] += 1
+            recent_success.append(float(bool(info.get("success", False))))
+            recent_return.append(ep_return)
+            ep_return = 0.0
+            obs, _ = env.reset()
+            builder.start(obs)
+        else:
+            obs = next_obs
+
+        if len(replay) >= cfg.learning_starts and counters["env_steps"] % cfg.update_every == 0:
+            batch = replay.sample(cfg.batch_size, rng, beta=priority_beta(counters["env_steps"], cfg))
+            last = learner.update(batch)
+            if cfg.prioritized:
+                replay.update_priorities(batch.indices, last["td_abs"], batch.stamps)
+            if learner.updates % cfg.eval_every_updates == 0:
+                run_eval()
+            if learner.updates % cfg.checkpoint_every_updates == 0:
+                save()
+        if on_progress is not None and counters["env_steps"] % cfg.progress_every_steps == 0:
+            on_progress(stats())
+
+    if not evals or evals[-1]["updates"] != learner.updates:
+        run_eval()
+    save()
+    return TrainResult(learner, stats(), evals)

@@ -1,0 +1,165 @@
+import json
+import random
+import struct
+
+import numpy as np
+import pytest
+import torch
+
+from facefind_common import checkpoint as ckpt
+from facefind_common.dqn import DQNConfig, DQNLearner
+from facefind_common.network import QNetwork
+from facefind_common.replay import Batch
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_torch_thread():
+    # 2 threads collapse when the 2-core machine is shared (bench/learner.py); restore for other modules.
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def batch(seed: int) -> Batch:
+    rng = np.random.default_rng(seed)
+    return Batch(obs=rng.integers(0, 256, (8, 84, 84), dtype=np.uint8), actions=rng.integers(0, 8, 8),
+                 rewards=rng.standard_normal(8).astype(np.float32),
+                 next_obs=rng.integers(0, 256, (8, 84, 84), dtype=np.uint8),
+                 terminated=rng.random(8) < 0.3, truncated=np.zeros(8, bool), n_steps=np.ones(8, np.int64),
+                 indices=np.arange(8), stamps=np.arange(8), is_weights=np.ones(8, np.float32),
+                 weights_version=np.zeros(8, np.int64))
+
+
+def trained_learner(cfg: DQNConfig, seed: int = 0, steps: int = 3) -> DQNLearner:
+    torch.manual_seed(seed)
+    learner = DQNLearner(cfg)
+    for i in range(steps):
+        learner.update(batch(i))
+    return learner
+
+
+def params(module):
+    return {k: v.clone() for k, v in module.state_dict().items()}
+
+
+def assert_same(a: dict, b: dict):
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+
+
+CFG = DQNConfig(target_update_period=2)
+
+
+def test_round_trip_is_bit_exact_and_training_continues_identically(tmp_path):
+    learner = trained_learner(CFG)
+    rng = np.random.default_rng(42)
+    rng.random(3)
+    random.seed(7)
+    torch.manual_seed(9)
+    ckpt.save(tmp_path, learner, CFG.to_dict(), {"env_steps": 123, "episodes": 9}, rng)
+    draws = (random.random(), rng.random(4), torch.rand(3))
+
+    restored = trained_learner(CFG, seed=1, steps=1)  # other weights, other optimiser state
+    rng2 = np.random.default_rng(0)
+    random.seed(0)
+    torch.manual_seed(0)
+    counters = ckpt.load(tmp_path, restored, CFG.to_dict(), rng=rng2)
+    assert counters == {"env_steps": 123, "episodes": 9}
+    assert restored.updates == learner.updates == 3
+    assert_same(params(restored.online), params(learner.online))
+    assert_same(params(restored.target), params(learner.target))
+    a, b = learner.optimizer.state_dict(), restored.optimizer.state_dict()
+    assert a["param_groups"] == b["param_groups"]
+    for i in a["state"]:
+        assert_same(a["state"][i], b["state"][i])
+    assert random.random() == draws[0]
+    np.testing.assert_array_equal(rng2.random(4), draws[1])
+    assert torch.equal(torch.rand(3), draws[2])
+
+    for i in range(3):  # the next updates (incl. a target sync) are bit-identical too
+        learner.update(batch(10 + i))
+        restored.update(batch(10 + i))
+    assert_same(params(restored.online), params(learner.online))
+    assert_same(params(restored.target), params(learner.target))
+
+
+def test_file_is_plain_safetensors_with_json_metadata(tmp_path):
+    path = ckpt.save(tmp_path, trained_learner(CFG, steps=1), CFG.to_dict(), {}, np.random.default_rng())
+    data = path.read_bytes()
+    (n,) = struct.unpack("<Q", data[:8])
+    header = json.loads(data[8:8 + n])
+    assert header["__metadata__"]["format"] == ckpt.FORMAT
+    meta = json.loads(header["__metadata__"]["meta"])
+    assert meta["config"] == CFG.to_dict() and meta["counters"]["updates"] == 1
+    assert {"online/features.0.weight", "target/head.2.bias", "optim/0/exp_avg", "rng/torch"} <= set(header)
+
+
+@pytest.mark.parametrize("damage, message", [
+    (lambda d: d[: len(d) // 2], "truncated or corrupt"),
+    (lambda d: b"\x00garbage" * 100, "truncated or corrupt"),
+    (lambda d: d[:-100] + bytes(100), "SHA-256"),  # header intact, tensor bytes replaced
+    (lambda d: b"", "truncated or corrupt"),
+])
+def test_corrupt_files_are_refused_with_a_clear_error(tmp_path, damage, message):
+    learner = trained_learner(CFG, steps=1)
+    path = ckpt.save(tmp_path, learner, CFG.to_dict(), {}, np.random.default_rng())
+    path.write_bytes(damage(path.read_bytes()))
+    before = params(learner.online)
+    with pytest.raises(ckpt.CheckpointError, match=message):
+        ckpt.load(tmp_path, learner, CFG.to_dict())
+    assert_same(params(learner.online), before)
+
+
+def test_missing_checkpoint_is_refused(tmp_path):
+    with pytest.raises(ckpt.CheckpointError, match="no checkpoint"):
+        ckpt.load(tmp_path, DQNLearner(CFG), CFG.to_dict())
+
+
+def test_other_architecture_is_refused(tmp_path):
+    ckpt.save(tmp_path, trained_learner(CFG, steps=1), CFG.to_dict(), {}, np.random.default_rng())
+    dueling = DQNConfig(target_update_period=2, dueling=True)
+    with pytest.raises(ckpt.CheckpointError, match="fingerprint"):
+        ckpt.load(tmp_path, DQNLearner(dueling), dueling.to_dict())
+
+
+def test_incompatible_config_is_refused_but_bookkeeping_may_change(tmp_path):
+    ckpt.save(tmp_path, trained_learner(CFG, steps=1), CFG.to_dict(), {"env_steps": 5}, np.random.default_rng())
+    changed = DQNConfig(target_update_period=2, gamma=0.9, n_step=3)
+    with pytest.raises(ckpt.CheckpointError, match=r"gamma: 0\.99 -> 0\.9.*n_step: 1 -> 3"):
+        ckpt.load(tmp_path, DQNLearner(changed), changed.to_dict(), DQNConfig.RESUME_MUTABLE)
+    longer = DQNConfig(target_update_period=2, total_env_steps=10**6, eval_every_updates=7)
+    assert ckpt.load(tmp_path, DQNLearner(longer), longer.to_dict(), DQNConfig.RESUME_MUTABLE) == {"env_steps": 5}
+
+
+def test_weights_message_round_trip_and_refusals():
+    src, dst = QNetwork(), QNetwork()
+    data = ckpt.encode_weights(src, version=17)
+    assert ckpt.decode_weights(data, dst) == 17
+    assert_same(params(dst), params(src))
+    with pytest.raises(ckpt.CheckpointError, match="fingerprint"):
+        ckpt.decode_weights(data, QNetwork(dueling=True))
+    for bad in (b"", b"\xff" * 16, data[:100], struct.pack("<Q", 2) + b"[]"):
+        with pytest.raises(ckpt.CheckpointError):
+            ckpt.decode_weights(bad, dst)
+
+
+def test_restored_optimiser_state_takes_the_parameter_layout(tmp_path):
+    # Fused Adam walks param, grad and state as flat memory: state restored contiguous next to a
+    # channels_last conv weight would update the wrong elements.
+    def fused(learner):
+        learner.optimizer = torch.optim.Adam(learner.online.parameters(), lr=1e-3, fused=True)
+        learner.update(batch(0))
+        return learner
+
+    learner = fused(DQNLearner(CFG))
+    ckpt.save(tmp_path, learner, CFG.to_dict(), {}, np.random.default_rng())
+    restored = fused(DQNLearner(CFG))
+    ckpt.load(tmp_path, restored, CFG.to_dict())
+    for p in restored.online.parameters():
+        for s in restored.optimizer.state[p].values():
+            assert s.ndim == 0 or s.stride() == p.stride()
+    learner.update(batch(1))
+    restored.update(batch(1))
+    assert_same(params(restored.online), params(learner.online))

@@ -1,0 +1,237 @@
+import dataclasses
+import math
+import time
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from gymnasium.utils.env_checker import check_env
+
+from facefind_common import testenv
+from facefind_common.checkpoint import CheckpointError
+from facefind_common.dqn import (
+    DQNConfig,
+    DQNLearner,
+    apex_epsilon,
+    linear_epsilon,
+    make_replay,
+    train,
+)
+from facefind_common.replay import Batch, Segment
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_torch_thread():
+    # 2 threads collapse when the 2-core machine is shared (bench/learner.py); restore for other modules.
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+GAMMA = 0.9
+TARGET_ROW = torch.tensor([0.1, 0.5, -0.2, 0.0, 0.0, 0.0, 0.0, 0.3])  # Q_target(s', .) for every s'
+
+
+def learner_with_constant_target(**cfg) -> DQNLearner:
+    torch.manual_seed(0)
+    learner = DQNLearner(DQNConfig(gamma=GAMMA, target_update_period=10_000, max_grad_norm=None, **cfg))
+    with torch.no_grad():  # last layer: zero weights, bias = the row -> the same Q-values for every state
+        learner.target.head[-1].weight.zero_()
+        learner.target.head[-1].bias.copy_(TARGET_ROW)
+    return learner
+
+
+def hand_batch(n_steps=(1, 1, 1), is_weights=(1.0, 1.0, 1.0)) -> Batch:
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, (6, 84, 84), dtype=np.uint8)
+    return Batch(
+        obs=frames[:3], next_obs=frames[3:], actions=np.array([0, 1, 7]),
+        rewards=np.array([-0.05, 1.0, -0.05], np.float32),
+        terminated=np.array([False, True, False]),  # a plain step, a termination (success) ...
+        truncated=np.array([False, False, True]),  # ... and a truncation after 20 steps
+        n_steps=np.array(n_steps), indices=np.arange(3), stamps=np.arange(3),
+        is_weights=np.array(is_weights, np.float32), weights_version=np.full(3, -1),
+    )
+
+
+def test_td_target_bootstraps_on_truncation_but_not_on_termination():
+    learner = learner_with_constant_target()
+    batch = hand_batch()
+    q_all = learner.q_values(batch.obs)
+    q_before = q_all[np.arange(3), batch.actions]
+    # y = r + gamma * (1 - terminated) * max_a' Q_target(s', a'), max = 0.5
+    y = np.array([-0.05 + 0.9 * 0.5, 1.0, -0.05 + 0.9 * 0.5])
+    out = learner.update(batch)
+    np.testing.assert_allclose(out["td_abs"], np.abs(q_before - y), rtol=1e-5, atol=1e-6)
+    assert out["loss"] == pytest.approx(np.mean((q_before - y) ** 2), rel=1e-5)
+    assert out["mean_q"] == pytest.approx(q_all.max(axis=1).mean(), rel=1e-5)
+    assert learner.updates == 1
+
+
+def test_n_step_discount_and_importance_weights():
+    learner = learner_with_constant_target()
+    batch = hand_batch(n_steps=(3, 2, 2), is_weights=(1.0, 0.5, 0.25))
+    q_before = learner.q_values(batch.obs)[np.arange(3), batch.actions]
+    y = np.array([-0.05 + 0.9**3 * 0.5, 1.0, -0.05 + 0.9**2 * 0.5])
+    out = learner.update(batch)
+    assert out["loss"] == pytest.approx(np.mean(np.array([1.0, 0.5, 0.25]) * (q_before - y) ** 2), rel=1e-5)
+
+
+def test_double_dqn_rates_the_online_argmax_with_the_target_net():
+    learner = learner_with_constant_target(double_dqn=True)
+    batch = hand_batch()
+    q_before = learner.q_values(batch.obs)[np.arange(3), batch.actions]
+    best = learner.q_values(batch.next_obs).argmax(axis=1)
+    boot = TARGET_ROW.numpy()[best]
+    y = np.array([-0.05 + 0.9 * boot[0], 1.0, -0.05 + 0.9 * boot[2]])
+    out = learner.update(batch)
+    np.testing.assert_allclose(out["td_abs"], np.abs(q_before - y), rtol=1e-5, atol=1e-6)
+
+
+def test_huber_loss_option():
+    learner = learner_with_constant_target(loss="huber")
+    batch = hand_batch()
+    batch.rewards[:] = [5.0, 1.0, -3.0]  # large errors: the linear part matters
+    q_before = learner.q_values(batch.obs)[np.arange(3), batch.actions]
+    y = batch.rewards + np.array([0.9 * 0.5, 0.0, 0.9 * 0.5])
+    d = np.abs(q_before - y)
+    huber = np.where(d <= 1, 0.5 * d**2, d - 0.5)
+    assert learner.update(batch)["loss"] == pytest.approx(huber.mean(), rel=1e-5)
+
+
+def test_target_network_syncs_every_k_updates_only():
+    learner = DQNLearner(DQNConfig(target_update_period=3))
+    batch = hand_batch()
+    for i in range(1, 7):
+        learner.update(batch)
+        same = all(torch.equal(a, b) for a, b in zip(learner.online.state_dict().values(),
+                                                     learner.target.state_dict().values(), strict=True))
+        assert same == (i % 3 == 0), f"after update {i}"
+
+
+def test_batch_from_replay_gives_the_hand_computed_discounts():
+    replay = make_replay(DQNConfig(gamma=GAMMA, replay_size=20))
+    frames = np.zeros((3, 84, 84), np.uint8)
+    replay.add_segment(Segment(frames, [0, 1], [-0.05, 1.0], [False, True], [False, False]))
+    replay.add_segment(Segment(frames, [0, 1], [-0.05, -0.05], [False, False], [False, True]))
+    b = replay.sample(64, np.random.default_rng(0))
+    expected = np.where(b.terminated, 0.0, GAMMA)
+    np.testing.assert_allclose(b.discount(GAMMA), expected)
+    assert b.terminated.any() and b.truncated.any()
+    assert not np.any(b.terminated & b.truncated)
+
+
+def test_act_is_greedy_and_takes_env_layouts():
+    learner = DQNLearner(DQNConfig())
+    obs = np.random.default_rng(0).integers(0, 256, (4, 84, 84, 1), dtype=np.uint8)
+    a = learner.act(obs)
+    assert a.shape == (4,) and a.dtype == np.int64
+    np.testing.assert_array_equal(a, learner.q_values(obs).argmax(axis=1))
+    np.testing.assert_array_equal(learner.act(obs.reshape(4, 1, 84, 84)), a)
+
+
+def test_epsilon_schedules():
+    cfg = DQNConfig(eps_start=1.0, eps_end=0.1, eps_decay_steps=100)
+    assert linear_epsilon(0, cfg) == 1.0
+    assert linear_epsilon(50, cfg) == pytest.approx(0.55)
+    assert linear_epsilon(100, cfg) == linear_epsilon(10**6, cfg) == pytest.approx(0.1)
+    assert apex_epsilon(0, 8) == pytest.approx(0.4)
+    assert apex_epsilon(7, 8) == pytest.approx(0.4**8)
+    assert apex_epsilon(3, 8) == pytest.approx(0.4 ** (1 + 7 * 3 / 7))
+    assert apex_epsilon(0, 1) == 0.4
+    with pytest.raises(ValueError):
+        apex_epsilon(8, 8)
+
+
+def test_config_validation_and_dict_round_trip():
+    cfg = DQNConfig(n_step=3, prioritized=True)
+    assert DQNConfig.from_dict(cfg.to_dict()) == cfg
+    with pytest.raises(ValueError, match="loss"):
+        DQNConfig(loss="l1")
+    with pytest.raises(ValueError, match="unknown"):
+        DQNConfig.from_dict({**cfg.to_dict(), "learning_rate": 1})
+    assert "RESUME_MUTABLE" not in cfg.to_dict()
+
+
+# ---- the test env and the loop ---------------------------------------------------------------------------
+
+def test_corridor_env_follows_the_env_contract():
+    env = gym.make(testenv.ENV_ID)
+    check_env(env.unwrapped, skip_render_check=True)
+    u = env.unwrapped
+    assert env.observation_space.shape == (84, 84, 1) and env.action_space.n == 8
+    assert gym.make(testenv.ENV_ID, channel_first=True).observation_space.shape == (1, 84, 84)
+    train_ids, eval_ids = u.start_ids("train"), u.start_ids("eval")
+    assert len(np.intersect1d(train_ids, eval_ids)) == 0 and len(eval_ids) > 0
+    assert [u.oracle_steps(s) for s in (0, 5, 9, u.goal)] == [2, 1, 2, 0]
+    obs, info = env.reset(seed=0, options={"start": 9})
+    obs, r, term, trunc, info = env.step(0)  # +1 from the last cell: out of range
+    assert (r, term, trunc, info["success"]) == (-1.0, True, False, False)
+    env.reset(options={"start": 2})
+    obs, r, term, trunc, info = env.step(5)  # +4: 2 -> 6, the goal
+    assert (r, term, info["success"]) == (1.0, True, True)
+    env.reset(options={"start": 2})
+    for i in range(20):  # +1, -1, ... never reaches the goal: truncated at 20, not terminated
+        obs, r, term, trunc, info = env.step(i % 2)
+    assert (r, term, trunc) == (-0.05, False, True)
+
+
+def greedy_eval(learner, env) -> dict:
+    u = env.unwrapped
+    ids = np.concatenate([u.start_ids("train"), u.start_ids("eval")])
+    success = optimal = 0
+    for s in ids:
+        obs, _ = u.reset(options={"start": int(s)})
+        steps = 0
+        for steps in range(1, 21):  # noqa: B007 (steps is read after the loop)
+            obs, _, term, trunc, info = u.step(int(learner.act(obs[None])[0]))
+            if term or trunc:
+                break
+        success += info["success"]
+        optimal += info["success"] and steps == u.oracle_steps(int(s))
+    return {"success": success / len(ids), "optimal": optimal / len(ids)}
+
+
+FAST = dict(total_env_steps=450, learning_starts=100, update_every=1, batch_size=16, lr=1e-3, gamma=0.9,
+            target_update_period=50, eps_decay_steps=300, replay_size=5_000, eval_every_updates=10**9,
+            progress_every_steps=50, torch_threads=1)
+
+
+def test_dqn_learns_the_corridor():
+    env = gym.make(testenv.ENV_ID)
+    progress = []
+    t0 = time.perf_counter()
+    result = train(env, DQNConfig(**FAST), eval_fn=lambda learner: greedy_eval(learner, env),
+                   on_progress=progress.append)
+    elapsed = time.perf_counter() - t0
+    final = result.evals[-1]
+    assert final["success"] == 1.0, result.evals
+    assert final["optimal"] >= 0.8, result.evals
+    # one update per env step once the replay holds learning_starts transitions (whole episodes)
+    assert 300 < result.stats["updates"] <= FAST["total_env_steps"] - FAST["learning_starts"] + 1
+    assert progress and progress[-1]["env_steps"] == FAST["total_env_steps"]
+    print(f"corridor: {result.stats['updates']} updates in {elapsed:.1f} s, final eval {final}")
+
+
+def test_train_resumes_counters_and_refuses_an_incompatible_config(tmp_path):
+    env = gym.make(testenv.ENV_ID)
+    small = {**FAST, "total_env_steps": 60, "learning_starts": 20, "update_every": 4}
+    cfg = DQNConfig(**small)
+    first = train(env, cfg, checkpoint_dir=tmp_path)
+    assert first.stats["env_steps"] == 60
+    longer = dataclasses.replace(cfg, total_env_steps=100)
+    second = train(env, longer, checkpoint_dir=tmp_path, resume=True)
+    assert second.stats["env_steps"] == 100
+    assert second.stats["episodes"] > first.stats["episodes"]
+    assert second.learner.updates > first.learner.updates  # continued from the saved count
+    with pytest.raises(CheckpointError, match="gamma"):
+        train(env, dataclasses.replace(longer, gamma=0.5), checkpoint_dir=tmp_path, resume=True)
+
+
+def test_progress_stats_are_finite_once_learning():
+    env = gym.make(testenv.ENV_ID)
+    seen = []
+    train(env, DQNConfig(**{**FAST, "total_env_steps": 80, "learning_starts": 30}), on_progress=seen.append)
+    last = seen[-1]
+    assert math.isfinite(last["loss"]) and math.isfinite(last["mean_q"]) and last["replay_size"] > 0

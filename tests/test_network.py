@@ -1,0 +1,87 @@
+import pytest
+import torch
+
+from facefind_common.network import QNetwork, fingerprint
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_torch_thread():
+    # 2 threads collapse when the 2-core machine is shared (bench/learner.py); restore for other modules.
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def conv_params(c_in, c_out, k):
+    return c_out * c_in * k * k + c_out
+
+
+def fc_params(n_in, n_out):
+    return n_out * n_in + n_out
+
+
+# Paper section 3: conv 32 8x8 s4 -> conv 64 4x4 s2 -> conv 64 3x3 s1 -> FC 256 -> FC 8.
+# Spatial size: (84 - 8) / 4 + 1 = 20, (20 - 4) / 2 + 1 = 9, 9 - 3 + 1 = 7, so FC 256 sees 64 * 7 * 7.
+CONVS = conv_params(1, 32, 8) + conv_params(32, 64, 4) + conv_params(64, 64, 3)  # 2080 + 32832 + 36928
+FLAT = 64 * 7 * 7
+
+
+def n_params(net):
+    return sum(p.numel() for p in net.parameters())
+
+
+def test_parameter_count_matches_the_paper_architecture():
+    assert n_params(QNetwork()) == CONVS + fc_params(FLAT, 256) + fc_params(256, 8) == 876_968
+    dueling = CONVS + fc_params(FLAT, 256) + fc_params(256, 1) + fc_params(FLAT, 256) + fc_params(256, 8)
+    assert n_params(QNetwork(dueling=True)) == dueling == 1_680_297
+
+
+@pytest.mark.parametrize("dueling", [False, True])
+@pytest.mark.parametrize("shape", [(5, 1, 84, 84), (5, 84, 84), (5, 84, 84, 1)])
+def test_output_shape_for_every_accepted_layout(shape, dueling):
+    net = QNetwork(dueling=dueling)
+    assert net(torch.zeros(shape, dtype=torch.uint8)).shape == (5, 8)
+
+
+def test_layouts_give_the_same_q_values():
+    net = QNetwork()
+    x = torch.randint(0, 256, (3, 84, 84), dtype=torch.uint8)
+    q = net(x)
+    torch.testing.assert_close(net(x[:, None]), q, rtol=0, atol=0)
+    torch.testing.assert_close(net(x[..., None].contiguous()), q, rtol=0, atol=0)
+
+
+def test_uint8_is_scaled_to_unit_range_inside():
+    net = QNetwork()
+    full = torch.full((2, 84, 84), 255, dtype=torch.uint8)
+    torch.testing.assert_close(net(full), net.q_from_scaled(torch.ones(2, 1, 84, 84)))
+
+
+def test_rejects_float_input_and_wrong_shapes():
+    net = QNetwork()
+    with pytest.raises(TypeError, match="uint8"):
+        net(torch.zeros(1, 84, 84))
+    with pytest.raises(ValueError, match="expected frames"):
+        net(torch.zeros(1, 3, 84, 84, dtype=torch.uint8))
+    with pytest.raises(ValueError, match="expected frames"):
+        net(torch.zeros(1, 64, 64, dtype=torch.uint8))
+
+
+def test_no_rectifier_after_the_last_layer_but_after_the_others():
+    net = QNetwork()
+    relus = [m for m in net.modules() if isinstance(m, torch.nn.ReLU)]
+    assert len(relus) == 4  # 3 conv + FC 256
+    with torch.no_grad():  # a negative output must come through: no ReLU on the Q-values
+        net.head[-1].weight.zero_()
+        net.head[-1].bias.fill_(-3.0)
+    assert torch.all(net(torch.zeros(1, 84, 84, dtype=torch.uint8)) == -3.0)
+
+
+def test_fingerprint_depends_on_architecture_not_on_values():
+    a, b = QNetwork(), QNetwork()
+    assert not torch.equal(a.head[0].weight, b.head[0].weight)
+    assert a.fingerprint() == b.fingerprint() == fingerprint(b)
+    assert QNetwork(dueling=True).fingerprint() != a.fingerprint()
+    assert QNetwork(n_actions=4).fingerprint() != a.fingerprint()
+    assert a.to(memory_format=torch.channels_last).fingerprint() == b.fingerprint()
