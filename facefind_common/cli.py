@@ -58,6 +58,25 @@ SERVICES = {"actor": "services.actor.__main__", "learner": "services.learner.lea
             "camera-emulator": "services.ptz_bridge.emulator", "router": "facefind_common.bus"}
 
 
+def _alive(args) -> int:
+    """Exit 0 when COMPONENT's liveliness token is on the network (compose healthchecks use this)."""
+    from . import bus
+
+    component = socket_hostname() if args.component == "auto" else args.component
+    with bus.open_session("client", connect=[args.connect]) as session:
+        replies = list(session.liveliness().get(bus.alive_key(args.rig, component), timeout=args.timeout))
+    alive = any(r.ok is not None for r in replies)
+    print(f"{component}: {'alive' if alive else 'not alive'}")
+    return 0 if alive else 1
+
+
+def socket_hostname() -> str:
+    import re
+    import socket
+
+    return "actor-" + re.sub(r"[^A-Za-z0-9_.\-]", "-", socket.gethostname())[:50]
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="facefind", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -99,6 +118,13 @@ def build_parser() -> argparse.ArgumentParser:
                             add_help=False)
         sp.add_argument("service_args", nargs=argparse.REMAINDER)
         sp.set_defaults(func=lambda a, name=name: _service(name, a.service_args))
+
+    al = sub.add_parser("alive", help="is a component's liveliness token present? (exit 0/1; healthchecks)")
+    al.add_argument("component", help="component id, or 'auto' for actor-<hostname>")
+    al.add_argument("--rig", choices=["arm", "ptz"], default="ptz")
+    al.add_argument("--connect", default="tcp/127.0.0.1:7447")
+    al.add_argument("--timeout", type=float, default=3.0)
+    al.set_defaults(func=_alive)
 
     from .report import add_report_parser
 

@@ -45,19 +45,21 @@ def _actor_envs(cfg: UpConfig) -> list[str]:
     return [("sim" if i % 2 else "replay") for i in range(cfg.actors)]
 
 
-def commands(cfg: UpConfig, run_dir: Path) -> dict[str, list[str]]:
+def commands(cfg: UpConfig, run_dir: Path, dataset: Path | None = None) -> dict[str, list[str]]:
     """name -> argv, the same command lines as compose.yaml (with the router on loopback)."""
     endpoint = f"tcp/127.0.0.1:{cfg.port}"
     c = ["--connect", endpoint]
     rig = ["--rig", cfg.rig]
+    data = ["--dataset", str(dataset)] if dataset else []
     out = {"router": service_argv("facefind_common.bus", "router", "--listen", endpoint)}
     if cfg.record:
         out["recorder"] = service_argv("services.recorder", *rig, *c, "--out", str(run_dir / "recording"))
     out["learner"] = service_argv("services.learner", *rig, *c, "--run-dir", str(run_dir), *cfg.learner_args)
     for i, env in enumerate(_actor_envs(cfg)):
         out[f"actor-{i}"] = service_argv("services.actor", *rig, *c, "--env", env, "--persons", cfg.persons,
+                                         *(data if env == "replay" else []),
                                          "--index", str(i), "--n-actors", str(cfg.actors))
-    out["evaluator"] = service_argv("services.actor", *rig, *c, "--evaluate", "--persons", cfg.persons,
+    out["evaluator"] = service_argv("services.actor", *rig, *c, "--evaluate", "--persons", cfg.persons, *data,
                                     "--eval-every", str(cfg.eval_every),
                                     *(["--eval-persons", cfg.eval_persons] if cfg.eval_persons else []))
     if cfg.rig == "ptz" and cfg.bridge:
@@ -115,9 +117,18 @@ class StatusBoard:
 
 
 def run(cfg: UpConfig) -> int:
+    from .capture import parse_persons
+    from .train import default_capture
+
     run_dir = cfg.run_dir or Path("runs") / time.strftime("%Y%m%d-%H%M%S")
     (run_dir / "logs").mkdir(parents=True, exist_ok=True)
-    cmds = commands(cfg, run_dir)
+    # The evaluator (and replay actors) need a capture: render it once, in the foreground, with a progress
+    # bar (about a minute or two for one ptz person on 2 cores); later runs re-use it.
+    persons = parse_persons(cfg.persons)
+    if cfg.eval_persons:
+        persons = tuple(dict.fromkeys(persons + parse_persons(cfg.eval_persons)))
+    dataset = default_capture(cfg.rig, persons)
+    cmds = commands(cfg, run_dir, dataset)
     (run_dir / "up.json").write_text(json.dumps({"config": {k: str(v) for k, v in cfg.__dict__.items()},
                                                   "commands": cmds}, indent=2))
     stop = threading.Event()

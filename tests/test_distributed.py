@@ -32,8 +32,10 @@ def wait_for(predicate, timeout: float, poll: float = 0.2):
     return None
 
 
-LEARNER_ARGS = ["--set", "learning_starts=300", "--set", "target_update_period=100", "--set", "lr=0.0005",
-                "--set", "replay_size=5000", "--set", "torch_threads=1", "--publish-every", "25",
+# The corridor settings of tests/test_dqn.py (one update per env step: replay ratio = batch size).
+LEARNER_ARGS = ["--set", "learning_starts=100", "--set", "target_update_period=50", "--set", "lr=0.001",
+                "--set", "gamma=0.9", "--set", "batch_size=16", "--set", "replay_size=5000",
+                "--set", "torch_threads=1", "--replay-ratio", "16", "--publish-every", "25",
                 "--checkpoint-every", "100"]
 
 
@@ -58,7 +60,7 @@ def test_router_learner_two_actors_learn_and_survive_kills(tmp_path):
             start("learner", "services.learner", *conn, "--run-dir", str(run_dir), *LEARNER_ARGS)
             actors = [start(f"actor-{i}", "services.actor", *conn, "--env", "corridor", "--index", str(i),
                             "--n-actors", "2", "--epsilon", "0.3") for i in range(2)]
-            start("evaluator", "services.actor", *conn, "--env", "corridor", "--evaluate", "--eval-every", "200",
+            start("evaluator", "services.actor", *conn, "--env", "corridor", "--evaluate", "--eval-every", "100",
                   "--episodes", "10")
             assert members.wait_until(lambda live: {"learner", "actor-0", "actor-1", "evaluator"} <= live, 60), (
                 members.live, [c.tail() for c in children])
@@ -70,7 +72,7 @@ def test_router_learner_two_actors_learn_and_survive_kills(tmp_path):
 
             solved = wait_for(learned, 150, poll=0)
             assert solved is not None, [c.tail() for c in children]
-            assert solved.iteration >= 200
+            assert solved.iteration >= 100
 
             # 2. SIGKILL one actor: membership notices, the learner goes on.
             actors[1].signal(signal.SIGKILL)

@@ -26,7 +26,7 @@ import torch
 
 from facefind_common import bus, wire
 from facefind_common.dqn import apex_epsilon, linear_epsilon
-from facefind_common.network import QNetwork, fingerprint
+from facefind_common.network import QNetwork
 from facefind_common.replay import SegmentBuilder
 
 
@@ -71,7 +71,7 @@ class Policy:
 
     def __init__(self):
         self.net = QNetwork().eval()
-        self.arch = fingerprint(self.net)
+        self.arch = wire.arch_fingerprint(self.net.state_dict())  # what Weights.from_state_dict stamps
         self.version = wire.NO_WEIGHTS
         self.run: str | None = None
         self.refused = 0
@@ -217,6 +217,11 @@ class Actor:
         last_stats, steps_at_stats = time.monotonic(), 0
         while not self.stop.is_set():
             self.poll_weights()
+            now = time.monotonic()
+            if now - last_stats >= cfg.stats_every_s:  # also while throttled: the status table shows why
+                rate = (self.env_steps - steps_at_stats) / (now - last_stats)
+                self.pub_stats.put(wire.Stats(component=cfg.actor_id, values=self.stats(rate)).encode())
+                last_stats, steps_at_stats = now, self.env_steps
             if self.throttled():
                 t = time.monotonic()
                 self.stop.wait(0.005)
@@ -250,11 +255,6 @@ class Actor:
                 start_pose = info.get("pose", ())
                 poses, first_step, t_in_episode, ep_return = [start_pose], 0, 0, 0.0
                 self.handle_control()
-            now = time.monotonic()
-            if now - last_stats >= cfg.stats_every_s:
-                rate = (self.env_steps - steps_at_stats) / (now - last_stats)
-                self.pub_stats.put(wire.Stats(component=cfg.actor_id, values=self.stats(rate)).encode())
-                last_stats, steps_at_stats = now, self.env_steps
 
     def close(self) -> None:
         for x in (*self.control, self.learner_stats, self.members, self.weights):
@@ -269,7 +269,8 @@ def parse_args(argv=None) -> tuple[ActorConfig, argparse.Namespace]:
     p = argparse.ArgumentParser(prog="python -m services.actor", description=__doc__.splitlines()[0])
     d = ActorConfig()
     p.add_argument("--rig", choices=["arm", "ptz"], default=d.rig)
-    p.add_argument("--id", dest="actor_id", default=None, help="unique component id (default actor-<index>)")
+    p.add_argument("--id", dest="actor_id", default=None,
+                   help="unique component id (default actor-<index>; 'auto': actor-<hostname>, for scaled replicas)")
     p.add_argument("--env", choices=["replay", "sim", "corridor"], default=d.env)
     p.add_argument("--dataset", default=None, help="capture .mcap for replay (default: captured on first use)")
     p.add_argument("--persons", default=d.persons)
@@ -293,6 +294,10 @@ def parse_args(argv=None) -> tuple[ActorConfig, argparse.Namespace]:
             p.error(f"--epsilon must be apex, linear or a number in [0, 1], got {a.epsilon!r}")
     if not 0 <= a.index < max(a.n_actors, 1):
         p.error(f"--index {a.index} must lie in 0..{a.n_actors - 1}")
+    if a.actor_id == "auto":
+        from facefind_common.cli import socket_hostname
+
+        a.actor_id = socket_hostname()
     cfg = ActorConfig(rig=a.rig, actor_id=a.actor_id or ("evaluator" if a.evaluate else f"actor-{a.index}"),
                       env=a.env, dataset=a.dataset, persons=a.persons,
                       connect=tuple(a.connect or ActorConfig.connect), mode=a.mode, index=a.index,

@@ -1,0 +1,678 @@
+"""The PTZ bridge: the paper's MDP on a VISCA camera, as one more actor of the learner (paper section 4.2).
+
+Three layers, each usable on its own (the tests drive the first two directly):
+
+- `CameraWorld`: the MDP on the camera, with the sim's code (mdp.to_state, FaceDetector, mdp.reward) on the
+  sim's grid (grid.ptz_grid). A pose is a grid index; Table 1's actions are whole grid steps, i.e. 32 / 128
+  VISCA units on the default grid. Rules that hold whatever the policy says:
+  * a move that would leave the grid (= the paper's soft limits) is out of range: reward -1, the episode
+    ends and NO command is sent;
+  * every move is checked with the position inquiry; a pose counts as reached within `tolerance_units`;
+    a timeout, error or wrong pose is retried with an absolute move (idempotent, unlike a relative one),
+    a dropped link is reconnected; when that fails the world raises CameraStuck;
+  * the observation is a frame that arrived after the move completed (frames.fresh_frame), never a
+    buffered one; a video that stalls or freezes raises CameraStuck too.
+- `run_episode`: one episode with any action chooser. A CameraStuck ends it as "aborted": the verified
+  steps are kept, the unreached one is dropped, and it is neither a success nor a failure of the policy.
+- `Bridge`: the actor around it (subclass of services.actor.actor.Actor: same Policy, epsilon, weights
+  subscription, learner-away buffer and keys, component id `bridge`), with the collect loop, the find
+  queryable and Stats; `sweep` writes a capture dataset of the grid.
+
+Pan sign: the MDP's pose is the sim's (pan + turns left, sim/rigs.py); VISCA pans right for +. The world
+maps pose pan q to VISCA units pan_sign * q (default -1), so sim and camera experience mean the same.
+"""
+
+from __future__ import annotations
+
+import base64
+import collections
+import dataclasses
+import json
+import logging
+import math
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import msgpack
+import numpy as np
+import zenoh
+
+from facefind_common import __version__, bus, dataset, wire
+from facefind_common.envs import is_eval_start
+from facefind_common.grid import Axis, PoseGrid, ptz_grid
+from facefind_common.mdp import MAX_STEPS, TAU, DetectorConfig, FaceDetector, reward, to_state
+from facefind_common.replay import SegmentBuilder
+from facefind_common.visca import PAPER_LIMITS, CameraError, ViscaError, ptz_action_units
+from services.actor.actor import Actor, ActorConfig, epsilon_for
+
+from .driver import CameraBusy, CameraTimeout, LinkDown, OutOfRange, PTZCamera
+from .frames import Frame, FreshConfig, FrozenVideo, Grabber, NoFrame, fresh_frame
+
+log = logging.getLogger(__name__)
+
+RIG = "ptz"
+COMPONENT = "bridge"
+PARTS_UNKNOWN = -1  # a real camera does not know which body parts it sees; replay treats -1 as "visible"
+
+
+def find_key(rig: str = RIG) -> str:
+    """The find queryable: one greedy episode from the current pose, on demand."""
+    return f"{bus.ROOT}/{rig}/bridge/find"
+
+
+class CameraStuck(Exception):
+    """The camera or its video did not do what the episode needs; the episode ends as aborted."""
+
+    def __init__(self, reason: str, message: str):
+        super().__init__(f"{reason}: {message}")
+        self.reason = reason  # a Stats key chunk: camera_timeout, link_down, not_reached, frozen_video, ...
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    fine_tilt: bool = False  # the paper's 13pi/8748 tilt step (moves are then absolute, to rounded units)
+    pan_sign: int = -1  # VISCA pan units per MDP pan unit (see module doc)
+    tilt_sign: int = 1
+    tolerance_units: int = 2  # a pose is reached when the inquiry is this close on both axes
+    move_retries: int = 2  # absolute re-sends after a failed or short move
+    reconnect_tries: int = 3
+    reconnect_backoff_s: float = 0.2  # doubling
+    video_retries: int = 1  # reopen the video and wait again this often before giving up
+    speed: int | None = None  # VISCA speed byte for both axes; None: the model's fastest
+    max_steps: int = MAX_STEPS
+    tau: float = TAU
+    fresh: FreshConfig = field(default_factory=FreshConfig)
+    detector: DetectorConfig = field(default_factory=DetectorConfig)
+
+
+@dataclass(eq=False)
+class Observation:
+    """What the camera shows at a verified grid pose."""
+
+    flat: int
+    pose: tuple[float, ...]  # MDP pose (pan, tilt) rad, the grid's values
+    units: tuple[int, int]  # where the camera said it was (VISCA units)
+    frame: Frame
+    state: np.ndarray  # 84x84 uint8
+    ratio: float | None
+    box: tuple[int, int, int, int] | None
+    success: bool
+    frames_waited: int = 0  # frames that arrived after the move completed, up to this one
+    frame_wait_s: float = 0.0
+
+    def face(self) -> tuple[float, float, float, float]:
+        """The face box normalised to the frame (x, y, w, h in [0, 1]), NaN when there is none."""
+        if self.box is None:
+            return (math.nan,) * 4
+        h, w = self.frame.rgb.shape[:2]
+        x, y, bw, bh = self.box
+        return tuple(float(min(max(v, 0.0), 1.0)) for v in (x / w, y / h, bw / w, bh / h))
+
+
+@dataclass(eq=False)
+class StepResult:
+    obs: Observation
+    reward: float
+    terminated: bool
+    truncated: bool
+    out_of_range: bool
+    move_s: float = 0.0  # command -> pose verified
+    total_s: float = 0.0  # command -> observation ready (move, fresh frame, detection)
+
+
+def sub_grid(grid: PoseGrid, pan: slice | None = None, tilt: slice | None = None) -> PoseGrid:
+    """The part of `grid` in index slices pan x tilt, as a grid of its own (same steps, so actions fit)."""
+    axes = []
+    for axis, sl in zip(grid.axes, (pan, tilt), strict=True):
+        idx = range(axis.count)[sl or slice(None)]
+        if len(idx) == 0 or idx.step != 1:
+            raise ValueError(f"slice {sl} of axis {axis.name} ({axis.count} values) is empty or strided")
+        axes.append(Axis(axis.name, float(axis.start + axis.step * idx.start), axis.step, len(idx), axis.unit))
+    return PoseGrid(grid.rig, tuple(axes))
+
+
+class CameraWorld:
+    """The MDP on a VISCA camera and its video. Blocking; one control loop."""
+
+    def __init__(self, camera: PTZCamera, grabber: Grabber, config: WorldConfig = WorldConfig(),
+                 grid: PoseGrid | None = None):
+        self.camera, self.grabber, self.config = camera, grabber, config
+        self.model = camera.model
+        self.grid = grid or ptz_grid(config.fine_tilt)
+        self.table = self.grid.neighbour_table(self.grid.action_steps()).tolist()
+        self.poses = [tuple(self.grid.pose(self.grid.unflat(i)).values()) for i in range(self.grid.size)]
+        m, sp, st = self.model, config.pan_sign, config.tilt_sign
+        self.units = [(m.rad_to_units(sp * p), m.rad_to_units(st * t)) for p, t in self.poses]
+        outside = [u for u in self.units if not PAPER_LIMITS.contains(m, *u)]
+        if outside:
+            raise ValueError(f"{len(outside)} grid poses (e.g. {outside[0]} units) leave the paper's soft limits")
+        self.detector = FaceDetector(config.detector)
+        self.flat: int | None = None  # the verified pose; None when unknown (start, after a failure)
+        self.obs: Observation | None = None
+        self.t = 0
+        self.counters: collections.Counter[str] = collections.Counter()
+
+    @property
+    def action_units(self) -> tuple[tuple[int, int], ...]:
+        """Table 1 in VISCA units as this world sends them (32 / 128 units on the default grid)."""
+        return tuple((self.config.pan_sign * dp, self.config.tilt_sign * dt)
+                     for dp, dt in ptz_action_units(self.model))
+
+    # -- camera ------------------------------------------------------------------------------------------------
+    def _reached(self, pos: tuple[int, int], target: tuple[int, int]) -> bool:
+        tol = self.config.tolerance_units
+        return abs(pos[0] - target[0]) <= tol and abs(pos[1] - target[1]) <= tol
+
+    def reconnect(self) -> None:
+        """Reopen the VISCA link (bounded tries); CameraStuck('link_down') when it stays down."""
+        backoff = self.config.reconnect_backoff_s
+        for attempt in range(self.config.reconnect_tries):
+            try:
+                self.camera.reconnect()
+                self.counters["reconnects"] += 1
+                return
+            except ViscaError as e:
+                log.warning("reconnect %d/%d failed: %s", attempt + 1, self.config.reconnect_tries, e)
+                time.sleep(backoff)
+                backoff *= 2
+        raise CameraStuck("link_down", f"{self.camera.transport.name} stayed down after "
+                                       f"{self.config.reconnect_tries} reconnects")
+
+    def _position(self) -> tuple[int, int] | None:
+        """The reported position, or None when the camera does not answer (a dead link is reconnected)."""
+        for _ in range(2):
+            try:
+                return self.camera.position_units()
+            except LinkDown:
+                self.reconnect()
+            except ViscaError:
+                return None
+        return None
+
+    def _move(self, target: tuple[int, int], relative: bool) -> tuple[float, tuple[int, int]]:
+        """Drive the camera to `target` units and verify it; returns (completion time, reported position)."""
+        speed = self.config.speed
+        problem = "no attempt"
+        reason = "not_reached"
+        for attempt in range(1 + self.config.move_retries):
+            try:
+                if attempt == 0 and relative and self.flat is not None:
+                    here = self.obs.units
+                    self.camera.relative_units(target[0] - here[0], target[1] - here[1], speed)
+                else:
+                    self.camera.absolute_units(*target, speed)
+                done = time.monotonic()
+                pos = self.camera.position_units()
+                if self._reached(pos, target):
+                    return done, pos
+                problem, reason = f"camera at {pos}, commanded {target}", "not_reached"
+                self.counters["not_reached"] += 1
+            except OutOfRange:
+                raise  # a grid pose outside the soft limits is a configuration error, not a camera fault
+            except LinkDown as e:
+                problem, reason = str(e), "link_down"
+                self.counters["link_down"] += 1
+                self.reconnect()
+            except (CameraTimeout, CameraError, ViscaError) as e:
+                reason = ("camera_busy" if isinstance(e, CameraBusy) else
+                          "camera_timeout" if isinstance(e, CameraTimeout) else "camera_error")
+                problem = str(e)
+                self.counters[reason] += 1
+                # The move may have run although its reply was lost: the inquiry says.
+                pos = self._position()
+                if pos is not None and self._reached(pos, target):
+                    return time.monotonic(), pos
+            if attempt < self.config.move_retries:
+                self.counters["move_retries"] += 1
+            log.info("move to %s, attempt %d: %s", target, attempt + 1, problem)
+        raise CameraStuck(reason, f"could not reach {target} units in {1 + self.config.move_retries} "
+                                  f"attempts ({problem})")
+
+    # -- video -------------------------------------------------------------------------------------------------
+    def _fresh(self, completed_at: float, before: Frame | None):
+        for attempt in range(1 + self.config.video_retries):
+            try:
+                return fresh_frame(self.grabber, completed_at, before, self.config.fresh)
+            except (NoFrame, FrozenVideo) as e:
+                reason = "frozen_video" if isinstance(e, FrozenVideo) else "no_video"
+                self.counters[reason] += 1
+                log.warning("video: %s (attempt %d)", e, attempt + 1)
+                if attempt == self.config.video_retries:
+                    raise CameraStuck(reason, str(e)) from e
+                self.grabber.reopen()
+                self.counters["video_reopens"] += 1
+                completed_at = time.monotonic()  # whatever the reopened stream shows is after the move
+
+    def _observe(self, flat: int, units: tuple[int, int], completed_at: float, before: Frame | None) -> Observation:
+        fresh = self._fresh(completed_at, before)
+        rgb = fresh.frame.rgb
+        det = self.detector.detect(rgb)
+        ratio = None if det is None else det.ratio
+        self.flat = flat
+        self.obs = Observation(flat, self.poses[flat], units, fresh.frame, to_state(rgb), ratio,
+                               None if det is None else det.box, ratio is not None and ratio <= self.config.tau,
+                               fresh.frames_waited, fresh.wait_s)
+        return self.obs
+
+    def _go(self, flat: int, relative: bool) -> tuple[Observation, float]:
+        # The newest frame before the command: a frozen video repeats it (the observation's frame may be
+        # older, and with sensor noise no two frames are alike). No check when the pose stays the same or
+        # the camera's pose is unknown (it may already be there).
+        before = self.grabber.latest() if self.obs is not None and self.obs.flat != flat else None
+        try:
+            done, pos = self._move(self.units[flat], relative)
+            moved_at = time.monotonic()
+            return self._observe(flat, pos, done, before), moved_at
+        except CameraStuck:
+            self.flat, self.obs = None, None  # the pose is unknown now
+            raise
+
+    # -- the MDP -----------------------------------------------------------------------------------------------
+    def reset(self, flat: int) -> Observation:
+        """Start an episode at grid pose `flat` (absolute move, verified, fresh frame)."""
+        self.t = 0
+        return self._go(flat, relative=False)[0]
+
+    def locate(self) -> int:
+        """The grid pose nearest to where the camera is now (position inquiry)."""
+        pos = self._position()
+        if pos is None:
+            raise CameraStuck("camera_timeout", "no answer to the position inquiry")
+        d = [(u[0] - pos[0]) ** 2 + (u[1] - pos[1]) ** 2 for u in self.units]
+        return int(np.argmin(d))
+
+    def step(self, action: int) -> StepResult:
+        """Table 1 action `action` from the current pose; CameraStuck if the camera fails."""
+        if self.flat is None or self.obs is None:
+            raise RuntimeError("step() before reset(): the pose is unknown")
+        t0 = time.monotonic()
+        self.t += 1
+        nxt = self.table[self.flat][int(action)]
+        if nxt < 0:  # would leave the soft limits: nothing is sent
+            self.counters["out_of_range"] += 1
+            return StepResult(self.obs, reward(None, True, self.config.tau), True, False, True)
+        obs, moved_at = self._go(nxt, relative=True)
+        r = reward(obs.ratio, False, self.config.tau)
+        terminated = obs.success
+        truncated = not terminated and self.t >= self.config.max_steps
+        now = time.monotonic()
+        return StepResult(obs, r, terminated, truncated, False, moved_at - t0, now - t0)
+
+    def close(self) -> None:
+        self.grabber.close()
+        self.camera.close()
+
+
+# ------------------------------------------------------------------------------------------------- episodes
+
+Chooser = Callable[[Observation], tuple[int, int]]  # obs -> (action, weights version it was chosen with)
+
+
+@dataclass(eq=False)
+class Episode:
+    start: Observation
+    steps: list[StepResult] = field(default_factory=list)
+    actions: list[int] = field(default_factory=list)
+    versions: list[int] = field(default_factory=list)
+    outcome: str = "running"  # success | failure | aborted
+    reason: str = ""  # success | out_of_range | max_steps | an abort reason
+    wall_s: float = 0.0
+
+    @property
+    def final(self) -> Observation:
+        return self.steps[-1].obs if self.steps else self.start
+
+    @property
+    def episode_return(self) -> float:
+        return float(sum(s.reward for s in self.steps))
+
+    @property
+    def aborted(self) -> bool:
+        return self.outcome == "aborted"
+
+
+def run_episode(world: CameraWorld, choose: Chooser, start: Observation,
+                between_steps: Callable[[], bool] | None = None) -> Episode:
+    """Step `world` from `start` until the episode ends. `between_steps()` returning False stops it (aborted,
+    reason 'stopped'). A CameraStuck aborts it; the steps that were verified stay in the episode."""
+    ep = Episode(start)
+    t0 = time.monotonic()
+    obs = start
+    try:
+        while True:
+            action, version = choose(obs)
+            step = world.step(action)
+            ep.steps.append(step)
+            ep.actions.append(int(action))
+            ep.versions.append(int(version))
+            obs = step.obs
+            if step.terminated or step.truncated:
+                ep.outcome = "success" if step.obs.success and not step.out_of_range else "failure"
+                ep.reason = ("success" if ep.outcome == "success" else
+                             "out_of_range" if step.out_of_range else "max_steps")
+                break
+            if between_steps is not None and not between_steps():
+                ep.outcome, ep.reason = "aborted", "stopped"
+                break
+    except CameraStuck as e:
+        log.warning("episode aborted: %s", e)
+        ep.outcome, ep.reason = "aborted", e.reason
+    ep.wall_s = time.monotonic() - t0
+    return ep
+
+
+def episode_arrays(ep: Episode) -> dict[str, np.ndarray]:
+    """The episode's verified steps as Transitions arrays (T+1 frames, poses and faces; T steps)."""
+    obs = [ep.start] + [s.obs for s in ep.steps]
+    return {
+        "frames": np.stack([o.state for o in obs]),
+        "poses": np.asarray([o.pose for o in obs], np.float32),
+        "faces": np.asarray([o.face() for o in obs], np.float32),
+        "actions": np.asarray(ep.actions, np.uint8),
+        "rewards": np.asarray([s.reward for s in ep.steps], np.float32),
+        "terminated": np.asarray([s.terminated for s in ep.steps], bool),
+        "truncated": np.asarray([s.truncated for s in ep.steps], bool),
+        "weights_version": np.asarray(ep.versions, np.int64),
+    }
+
+
+# --------------------------------------------------------------------------------------------------- bridge
+
+@dataclass(frozen=True)
+class BridgeConfig:
+    start_attempts: int = 50  # random start poses tried until one shows no centred face
+    recover_backoff_s: float = 1.0  # between recovery attempts after an abort, doubling up to 30 s
+    find_max_steps: int = MAX_STEPS
+    timing_window: int = 200  # steps the step-time figures in Stats are taken over
+
+
+class Bridge(Actor):
+    """The camera as an actor: collect episodes, answer find queries, publish Transitions(real=True)."""
+
+    def __init__(self, cfg: ActorConfig, session, world: CameraWorld, config: BridgeConfig = BridgeConfig()):
+        super().__init__(cfg, session, env=world)
+        self.world = world
+        self.config = config
+        # A channel, not a callback: a find runs for seconds and must not hold Zenoh's receive thread.
+        self.find_queries = session.declare_queryable(find_key(cfg.rig), zenoh.handlers.FifoChannel(8))
+        self.episode_id = 0  # Transitions.episode, aborted episodes included
+        self.successes = 0
+        self.aborted: collections.Counter[str] = collections.Counter()
+        self.finds = 0
+        self.timing: dict[str, collections.deque] = {
+            k: collections.deque(maxlen=config.timing_window) for k in ("step_s", "move_s", "frame_s", "frames")}
+        self._last_stats = time.monotonic()
+        self._steps_at_stats = 0
+        self._recover_backoff = config.recover_backoff_s
+
+    # -- acting ------------------------------------------------------------------------------------------------
+    def choose_epsilon_greedy(self, obs: Observation) -> tuple[int, int]:
+        eps = epsilon_for(self.cfg, self.policy.version)
+        if self.rng.random() < eps:
+            return int(self.rng.integers(8)), self.policy.version
+        return int(self.policy.act(obs.state[None])[0]), self.policy.version
+
+    def choose_greedy(self, obs: Observation) -> tuple[int, int]:
+        return int(self.policy.act(obs.state[None])[0]), self.policy.version
+
+    def between_steps(self) -> bool:
+        self.poll_weights()  # act with the newest weights, also within an episode
+        self.maybe_publish_stats()
+        return not self.stop.is_set()
+
+    def random_start(self) -> Observation | None:
+        """A random training-split grid pose where the detector finds no centred face (on a real camera
+        there is no segmentation to say whether the person is visible)."""
+        grid = self.world.grid
+        for _ in range(self.config.start_attempts):
+            flat = int(self.rng.integers(grid.size))
+            if is_eval_start(flat):  # the evaluator's held-out starts (scene 0 of a capture of this camera)
+                continue
+            obs = self.world.reset(flat)
+            if not obs.success:
+                return obs
+        self.aborted["no_start"] += 1
+        return None
+
+    # -- publishing --------------------------------------------------------------------------------------------
+    def record(self, ep: Episode) -> None:
+        """Ship the episode's verified steps; EpisodeStats only when it was not aborted."""
+        for s in ep.steps:
+            if not s.out_of_range:
+                self.timing["step_s"].append(s.total_s)
+                self.timing["move_s"].append(s.move_s)
+                self.timing["frame_s"].append(s.obs.frame_wait_s)
+                self.timing["frames"].append(s.obs.frames_waited)
+        self.env_steps += len(ep.steps)
+        if ep.steps:
+            arrays = episode_arrays(ep)
+            builder = SegmentBuilder(self.cfg.segment_len)
+            builder.start(arrays["frames"][0])
+            first = 0
+            for i in range(len(ep.steps)):
+                seg = builder.step(int(arrays["actions"][i]), float(arrays["rewards"][i]), arrays["frames"][i + 1],
+                                   bool(arrays["terminated"][i]), bool(arrays["truncated"][i]),
+                                   weights_version=int(arrays["weights_version"][i]))
+                if seg is None and i == len(ep.steps) - 1:
+                    seg = builder.flush()  # an aborted episode: the verified part, without done flags
+                if seg is not None:
+                    self.ship(self.transitions_message(seg, first, arrays["poses"][first:i + 2],
+                                                       arrays["faces"][first:i + 2]))
+                    first = i + 1
+        if ep.aborted:
+            self.aborted[ep.reason] += 1
+        else:
+            self.episodes += 1
+            self.successes += ep.outcome == "success"
+            self.pub_episodes.put(wire.EpisodeStats(
+                rig=self.cfg.rig, actor=self.cfg.actor_id, episode=self.episode_id, steps=len(ep.steps),
+                episode_return=ep.episode_return, success=ep.outcome == "success",
+                epsilon=epsilon_for(self.cfg, self.policy.version), weights_version=self.policy.version,
+                start_pose=ep.start.pose, env_steps_per_s=len(ep.steps) / max(ep.wall_s, 1e-9),
+                real=True).encode())
+        self.episode_id += 1
+
+    def transitions_message(self, seg, first_step: int, poses: np.ndarray, faces: np.ndarray) -> bytes:
+        return wire.Transitions(
+            rig=self.cfg.rig, actor=self.cfg.actor_id, run=self.policy.run, episode=self.episode_id,
+            first_step=first_step, frames=seg.frames, actions=seg.actions.astype(np.uint8), rewards=seg.rewards,
+            terminated=seg.terminated, truncated=seg.truncated, weights_version=seg.weights_version,
+            poses=poses, faces=faces, real=True).encode()
+
+    def stats(self, rate: float) -> dict:
+        out = super().stats(rate)
+        cam = self.world.camera.stats
+        out.update({
+            "real": True, "successes": self.successes, "aborted_episodes": sum(self.aborted.values()),
+            **{f"aborted/{k}": v for k, v in sorted(self.aborted.items())},
+            **{f"world/{k}": v for k, v in sorted(self.world.counters.items())},
+            "find_queries": self.finds, "camera_ok": self.world.flat is not None,
+            "visca/commands": cam.commands, "visca/timeouts": cam.timeouts, "visca/retransmits": cam.retransmits,
+            "visca/reconnects": cam.reconnects, "visca/malformed": cam.malformed,
+            "video/frames": self.world.grabber.count, "video/opens": self.world.grabber.opens,
+            "video/read_failures": self.world.grabber.read_failures,
+        })
+        for key, values in self.timing.items():
+            if values:
+                arr = np.asarray(values, float)
+                scale, unit = (1000.0, "_ms") if key.endswith("_s") else (1.0, "")
+                name = key[:-2] if key.endswith("_s") else "frames_after_move"
+                out[f"{name}{unit}/mean"] = float(arr.mean() * scale)
+                out[f"{name}{unit}/p50"] = float(np.percentile(arr, 50) * scale)
+                out[f"{name}{unit}/p95"] = float(np.percentile(arr, 95) * scale)
+                out[f"{name}{unit}/max"] = float(arr.max() * scale)
+        return out
+
+    def maybe_publish_stats(self, force: bool = False) -> None:
+        now = time.monotonic()
+        if force or now - self._last_stats >= self.cfg.stats_every_s:
+            rate = (self.env_steps - self._steps_at_stats) / max(now - self._last_stats, 1e-9)
+            self.pub_stats.put(wire.Stats(component=self.cfg.actor_id, values=self.stats(rate)).encode())
+            self._last_stats, self._steps_at_stats = now, self.env_steps
+
+    # -- find --------------------------------------------------------------------------------------------------
+    def find(self, max_steps: int | None = None) -> dict:
+        """One greedy episode from (the grid pose nearest to) the current pose; the reply as a dict."""
+        self.finds += 1
+        world = self.world
+        saved = world.config
+        try:
+            if max_steps is not None:
+                world.config = dataclasses.replace(saved, max_steps=max_steps)
+            start = world.reset(world.locate() if world.flat is None else world.flat)
+            if start.success:
+                ep = Episode(start, outcome="success", reason="already_centred")
+            else:
+                ep = run_episode(world, self.choose_greedy, start, lambda: not self.stop.is_set())
+        except CameraStuck as e:
+            return {"success": False, "outcome": "aborted", "reason": e.reason, "error": str(e), "steps": 0,
+                    "weights_version": self.policy.version}
+        finally:
+            world.config = saved
+        final = ep.final
+        ok, jpeg = cv2.imencode(".jpg", cv2.cvtColor(final.frame.rgb, cv2.COLOR_RGB2BGR))
+        return {
+            "success": ep.outcome == "success", "outcome": ep.outcome, "reason": ep.reason, "steps": len(ep.steps),
+            "return": ep.episode_return, "actions": ep.actions, "start_pose": list(start.pose),
+            "final_pose": list(final.pose), "final_pose_units": list(final.units),
+            "ratio": final.ratio, "face_box": None if final.box is None else list(final.box),
+            "weights_version": self.policy.version, "jpeg": jpeg.tobytes() if ok else b"",
+        }
+
+    def answer(self, query) -> None:
+        """Run a find for one query and reply: msgpack map, or JSON with ?format=json (jpeg as base64)."""
+        with query:
+            params = query.parameters
+            fmt = params.get("format") or "msgpack"
+            try:
+                max_steps = params.get("max_steps")
+                max_steps = None if max_steps is None else int(max_steps)
+                if fmt not in ("msgpack", "json") or (max_steps is not None and not 1 <= max_steps <= 1000):
+                    raise ValueError
+            except ValueError:
+                query.reply_err(b"parameters: format=msgpack|json, max_steps=1..1000")
+                return
+            result = self.find(max_steps)
+            if fmt == "json":
+                payload = json.dumps({**result, "jpeg": base64.b64encode(result.get("jpeg", b"")).decode()}).encode()
+            else:
+                payload = msgpack.packb(result, use_bin_type=True)
+            query.reply(find_key(self.cfg.rig), payload)
+
+    def serve_queries(self) -> int:
+        n = 0
+        while (query := self.find_queries.try_recv()) is not None:
+            self.answer(query)
+            n += 1
+        return n
+
+    # -- loops -------------------------------------------------------------------------------------------------
+    def recover(self) -> bool:
+        """After an abort: reconnect the camera and the video. False (after a pause) while they stay down."""
+        try:
+            self.world.reconnect()
+            self.world.grabber.next_frame(-1, self.world.config.fresh.timeout_s, time.monotonic())
+            self._recover_backoff = self.config.recover_backoff_s
+            return True
+        except (CameraStuck, NoFrame, ViscaError) as e:
+            log.warning("camera still unusable: %s; next try in %.1f s", e, self._recover_backoff)
+            self.stop.wait(self._recover_backoff)
+            self._recover_backoff = min(2 * self._recover_backoff, 30.0)
+            return False
+
+    def run(self) -> None:
+        """Collect mode: epsilon-greedy episodes from random starts, shipped like an actor's."""
+        while not self.stop.is_set():
+            self.poll_weights()
+            self.handle_control()
+            self.serve_queries()
+            self.maybe_publish_stats()
+            if self.cfg.max_episodes is not None and self.episode_id >= self.cfg.max_episodes:
+                break
+            if self.world.flat is None and self.episode_id and not self.recover():
+                continue
+            try:
+                start = self.random_start()
+            except CameraStuck as e:
+                log.warning("start pose: %s", e)
+                self.aborted[e.reason] += 1
+                self.episode_id += 1
+                continue
+            if start is None:
+                continue
+            self.record(run_episode(self.world, self.choose_epsilon_greedy, start, self.between_steps))
+        self.maybe_publish_stats(force=True)
+
+    def run_find(self) -> None:
+        """Find mode: answer find queries until stopped."""
+        while not self.stop.is_set():
+            self.poll_weights()
+            self.handle_control()
+            if self.serve_queries() == 0:
+                self.stop.wait(0.02)
+            self.maybe_publish_stats()
+        self.maybe_publish_stats(force=True)
+
+    def close(self) -> None:
+        self.find_queries.undeclare()
+        super().close()
+
+
+# ---------------------------------------------------------------------------------------------------- sweep
+
+def serpentine(grid: PoseGrid) -> Iterator[int]:
+    """Flat indices pan-major, tilt running up and down alternately: every move is one grid step."""
+    n_pan, n_tilt = grid.shape
+    for i in range(n_pan):
+        for j in (range(n_tilt) if i % 2 == 0 else reversed(range(n_tilt))):
+            yield grid.flat((i, j))
+
+
+def sweep(world: CameraWorld, out: Path, *, camera_info: dict, person: int = -1, variant: int = 0,
+          jpeg: bool = False, progress: bool = True, retries: int = 3) -> Path:
+    """Traverse the world's grid and write a capture dataset (facefind_common.dataset) that
+    make_replay_env loads. Parts are unknown on a camera (PARTS_UNKNOWN). Absolute moves only."""
+    from tqdm import tqdm
+
+    from facefind_common.sim.persons import PARTS
+
+    grid = world.grid
+    params = {"rig": RIG, "source": "visca", "grid": grid.to_dict(), "person": person, "variant": variant,
+              "detector": world.config.detector.to_dict(), "camera": camera_info, "jpeg": jpeg,
+              "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+    meta = {
+        "format_version": dataset.FORMAT_VERSION, "facefind_version": __version__, "rig": RIG,
+        "grid": grid.to_dict(), "scenes": [{"person": person, "variant": variant}], "persons": {},
+        "parts": list(PARTS), "parts_known": False, "detector": world.config.detector.to_dict(),
+        "camera": camera_info, "params": params, "params_hash": dataset.params_hash(params),
+    }
+
+    def records():
+        bar = tqdm(total=grid.size, desc="sweep ptz", unit="pose", disable=not progress)
+        try:
+            for flat in serpentine(grid):
+                for attempt in range(retries + 1):
+                    try:
+                        obs = world.reset(flat)
+                        break
+                    except CameraStuck as e:
+                        if attempt == retries:
+                            raise
+                        log.warning("sweep at pose %d: %s; retrying", flat, e)
+                        world.reconnect()
+                rec = {"scene": 0, "index": flat, "pose": list(obs.pose), "units": list(obs.units),
+                       "state": obs.state.tobytes(), "ratio": obs.ratio,
+                       "box": None if obs.box is None else list(obs.box), "parts": PARTS_UNKNOWN}
+                if jpeg:
+                    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(obs.frame.rgb, cv2.COLOR_RGB2BGR),
+                                           [cv2.IMWRITE_JPEG_QUALITY, 90])
+                    rec["jpeg"] = buf.tobytes()
+                yield rec
+                bar.update(1)
+        finally:
+            bar.close()
+
+    return dataset.write_capture(Path(out), meta, records(), total=grid.size)
