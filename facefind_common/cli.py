@@ -126,9 +126,12 @@ def build_parser() -> argparse.ArgumentParser:
     al.add_argument("--timeout", type=float, default=3.0)
     al.set_defaults(func=_alive)
 
+    from .replaytool import add_inspect_parser, add_replay_parser
     from .report import add_report_parser
 
     add_report_parser(sub)
+    add_replay_parser(sub)
+    add_inspect_parser(sub)
 
     t = sub.add_parser("train", help="single-process DQN training (the reference loop)")
     t.add_argument("--rig", choices=["arm", "ptz"], default="arm")
@@ -154,6 +157,9 @@ def _service(name: str, argv: list[str]) -> int:
 def main(argv: list[str] | None = None) -> int:
     from .dataset import DatasetError
 
+    argv = sys.argv[1:] if argv is None else argv
+    if argv and argv[0] in SERVICES:  # argparse's REMAINDER cannot take a leading option: hand over directly
+        return _service(argv[0], argv[1:])
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)

@@ -162,3 +162,20 @@ def test_load_cache_matches_mcap(arm_capture):
     for x in (b, c):
         assert np.array_equal(a.states, x.states) and np.array_equal(a.parts, x.parts)
         assert np.array_equal(a.ratio, x.ratio, equal_nan=True)
+
+
+def test_capture_reuses_a_file_with_the_same_parameters_and_refuses_others(tmp_path):
+    from facefind_common.capture import CaptureSpec, capture, parse_persons
+
+    spec = CaptureSpec(rig="ptz", persons=(0,))
+    out = tmp_path / "ptz.mcap"
+    g = small_ptz_grid()
+    make_capture(out, g, centred_at((4, 4)), meta_extra={"params_hash": ds.params_hash(spec.params())})
+    before = out.stat().st_mtime_ns
+    assert capture(spec, out, progress=False) == out  # same parameters: nothing rendered
+    assert out.stat().st_mtime_ns == before
+    with pytest.raises(ds.DatasetError, match="other parameters"):
+        capture(CaptureSpec(rig="ptz", persons=(1,)), out, progress=False)
+    assert parse_persons("0-2,5,1") == (0, 1, 2, 5)
+    with pytest.raises(ValueError):
+        parse_persons(",")

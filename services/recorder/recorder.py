@@ -1,0 +1,353 @@
+"""The recorder: every message on the bus into MCAP files, exactly as it travelled, without ever slowing the bus.
+
+    subscriber facefind/** (direct callback) --(key, bytes, receive time)--> McapLogWriter (own thread, bounded)
+                                             \\--transitions/stats/episodes/eval--> mirror worker (bounded queue)
+    liveliness subscriber facefind/** (history) --join/leave--> facefind/<rig>/membership events
+
+The Zenoh callback does three cheap things: copy the payload, hand it to the writer (which queues it, or drops
+and counts it when its backlog is full), and offer it to the mirror worker (again: queue or drop-and-count).
+Nothing in it decodes, encodes, locks for long or waits, so a slow disk or a burst never pushes back on a BLOCK
+publisher (bus module doc: a blocked receiver stalls the link and Zenoh closes it after 5 s).
+
+Files: `<out>/<prefix>-NNNN.mcap`, prefix `<rig or all>-<start time>`, one channel per key expression,
+message encoding msgpack, payloads byte-for-byte, one schema per wire type (wire.SCHEMAS), log time = receive
+time, publish time = the message's "ts". The writer flushes every `flush_s` (a SIGKILL loses at most that),
+rotates by size and age, and finishes the file on SIGTERM/SIGINT.
+
+Foxglove mirrors (off with --no-mirrors), written by the worker thread off the Zenoh thread:
+- `<key>/image`: foxglove.CompressedImage (PNG) of every frame of every `mirror_every`-th Transitions segment.
+  A segment carries no per-frame times, so its frames are laid out after the segment's receive time, spaced
+  by the time since the previous segment on that key divided by the frame count (clamped): playback shows
+  each segment at about the speed it was acted, one segment late.
+- `<key>/plot`: the numeric values of Stats, EpisodeStats and EvalResult as flat JSON for the plot panel.
+
+Its own health goes out every `stats_s` as Stats on `facefind/<rig>/stats/<id>` (written, written_per_s,
+dropped, backlog, ...), with a liveliness token `facefind/<rig>/alive/<id>`; recording all rigs, on each rig.
+"""
+
+from __future__ import annotations
+
+import argparse
+import queue
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from facefind_common import bus, wire
+from facefind_common.mcaplog import FOXGLOVE_COMPRESSED_IMAGE, McapLogConfig, McapLogWriter, foxglove_compressed_image
+
+MIRRORED_KINDS = ("transitions", "stats", "episodes", "eval")
+MIN_FRAME_GAP_NS = 1_000_000  # mirror frame spacing bounds (see module doc)
+MAX_FRAME_GAP_NS = 200_000_000
+FIRST_FRAME_GAP_NS = 50_000_000  # no previous segment on this key: assume 20 steps per second
+
+
+@dataclass(frozen=True)
+class RecorderConfig:
+    out: Path = Path("recording")
+    rig: str | None = None  # None: every rig
+    component: str = "recorder"
+    connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+    listen: tuple[str, ...] = ()
+    mode: str = "client"
+    prefix: str | None = None  # file name prefix; default <rig or all>-<start time>
+    mirrors: bool = True
+    mirror_every: int = 1  # mirror the frames of every Nth Transitions segment per key
+    mirror_queue: int = 64  # messages waiting for the mirror worker; past that they are not mirrored (counted)
+    flush_s: float = 1.0
+    rotate_mb: float | None = 1024.0  # None: never
+    rotate_s: float | None = 3600.0  # None: never
+    queue_messages: int = 10_000
+    queue_mb: float = 512.0
+    stats_s: float = 1.0
+
+    @property
+    def key(self) -> str:
+        return f"{bus.ROOT}/{self.rig}/**" if self.rig else f"{bus.ROOT}/**"
+
+    @property
+    def presence_rigs(self) -> tuple[str, ...]:
+        """Rigs whose stats/alive keys carry this recorder: its own, or all when it records all."""
+        return (self.rig,) if self.rig else wire.RIGS
+
+
+def membership_topic(rig: str) -> str:
+    return f"{bus.ROOT}/{rig}/membership"
+
+
+def plot_values(msg: wire.Message) -> dict[str, float | int | bool] | None:
+    """The numeric fields of a message for Foxglove's plot panel, or None if it has none worth plotting."""
+    if isinstance(msg, wire.Stats):
+        values = msg.values
+    elif isinstance(msg, wire.EpisodeStats):
+        values = {"episode": msg.episode, "steps": msg.steps, "episode_return": msg.episode_return,
+                  "success": msg.success, "epsilon": msg.epsilon, "weights_version": msg.weights_version}
+    elif isinstance(msg, wire.EvalResult):
+        values = {"iteration": msg.iteration, "avg_steps": msg.avg_steps, "avg_reward": msg.avg_reward,
+                  "success_rate": msg.success_rate, "optimality_gap": msg.optimality_gap}
+    else:
+        return None
+    numeric = {k: v for k, v in values.items() if isinstance(v, bool | int | float)}
+    return numeric or None
+
+
+class MirrorWorker:
+    """Decodes and re-encodes for Foxglove on its own thread; `offer` (the Zenoh thread) never waits."""
+
+    def __init__(self, writer: McapLogWriter, every: int, capacity: int):
+        self.writer = writer
+        self.every = max(1, every)
+        self.counter = wire.DecodeCounter()
+        self.offered = 0
+        self.dropped = 0  # not mirrored: the queue was full
+        self.mirrored = 0  # mirror messages handed to the writer
+        self.errors = 0
+        self._queue: queue.Queue[tuple[str, str, bytes, int] | None] = queue.Queue(maxsize=capacity)
+        self._seen: dict[str, int] = {}  # transitions key -> segments offered (every Nth is mirrored)
+        self._last_recv: dict[str, int] = {}  # transitions key -> receive time of the previous mirrored segment
+        self._lock = threading.Lock()
+        self._thread = threading.Thread(target=self._run, name="mirror-worker", daemon=True)
+        self._thread.start()
+
+    def offer(self, kind: str, key: str, payload: bytes, recv_ns: int) -> None:
+        with self._lock:
+            if kind == "transitions":
+                n = self._seen.get(key, 0)
+                self._seen[key] = n + 1
+                if n % self.every:
+                    return
+            self.offered += 1
+        try:
+            self._queue.put_nowait((kind, key, payload, recv_ns))
+        except queue.Full:
+            with self._lock:
+                self.dropped += 1
+
+    def _run(self) -> None:
+        while True:
+            item = self._queue.get()
+            if item is None:
+                return
+            try:
+                self._mirror(*item)
+            except Exception:  # a bad message must never end the worker
+                self.errors += 1
+
+    def _mirror(self, kind: str, key: str, payload: bytes, recv_ns: int) -> None:
+        msg = self.counter.decode(payload)
+        if msg is None:
+            return
+        if isinstance(msg, wire.Transitions):
+            self._mirror_frames(key, msg, recv_ns)
+            return
+        values = plot_values(msg)
+        if values is not None and self.writer.write_stats(f"{key}/plot", values, recv_ns=recv_ns):
+            self.mirrored += 1
+
+    def _mirror_frames(self, key: str, msg: wire.Transitions, recv_ns: int) -> None:
+        n = len(msg.frames)
+        previous = self._last_recv.get(key)
+        self._last_recv[key] = recv_ns
+        gap = FIRST_FRAME_GAP_NS if previous is None else (recv_ns - previous) // n
+        gap = min(max(gap, MIN_FRAME_GAP_NS), MAX_FRAME_GAP_NS)
+        for i, frame in enumerate(msg.frames):
+            at = recv_ns + i * gap  # the frame's place in playback (header stamp and log time alike)
+            frame_id = f"{msg.actor}/episode-{msg.episode}/step-{msg.first_step + i}"
+            data = foxglove_compressed_image(np.asarray(frame), at, frame_id)
+            if self.writer.write_json(f"{key}/image", data, FOXGLOVE_COMPRESSED_IMAGE, publish_ns=msg.ts,
+                                      recv_ns=at):
+                self.mirrored += 1
+
+    def backlog(self) -> int:
+        return self._queue.qsize()
+
+    def close(self, timeout: float = 10.0) -> None:
+        """Mirrors what is queued, then stops."""
+        self._queue.put(None)  # the worker drains the queue before reaching it
+        self._thread.join(timeout)
+
+
+class Recorder:
+    """Subscribes, records, mirrors and reports; `run(stop)` publishes stats until `stop` is set."""
+
+    def __init__(self, cfg: RecorderConfig, session: zenoh.Session):
+        self.cfg = cfg
+        self.session = session
+        prefix = cfg.prefix or f"{cfg.rig or 'all'}-{time.strftime('%Y%m%d-%H%M%S')}"
+        mb = 1 << 20
+        self.path_prefix = cfg.out / prefix
+        self.writer = McapLogWriter(self.path_prefix, wire.SCHEMAS, McapLogConfig(
+            flush_interval_s=cfg.flush_s,
+            rotate_bytes=None if cfg.rotate_mb is None else int(cfg.rotate_mb * mb),
+            rotate_s=cfg.rotate_s, queue_max_messages=cfg.queue_messages, queue_max_bytes=int(cfg.queue_mb * mb),
+            foxglove_mirrors=cfg.mirrors))
+        self.mirror = MirrorWorker(self.writer, cfg.mirror_every, cfg.mirror_queue) if cfg.mirrors else None
+        self.own_stats_keys = {bus.stats_key(rig, cfg.component) for rig in cfg.presence_rigs}
+        self._lock = threading.Lock()
+        self.received = 0  # bus messages, not counting our own stats
+        self.ignored = 0  # DELETE samples (nothing to record)
+        self.membership_events = 0
+        self.callback_s = 0.0  # seconds the Zenoh thread spent in _on_sample, all samples
+        self.callback_max_s = 0.0  # the longest single call since the last stats message
+        self.live: set[str] = set()  # liveliness keys present now
+        self._sub = session.declare_subscriber(cfg.key, zenoh.handlers.Callback(self._on_sample, indirect=False))
+        self._alive_sub = session.liveliness().declare_subscriber(
+            cfg.key, zenoh.handlers.Callback(self._on_liveliness, indirect=False), history=True)
+        self.stats_pubs = [bus.declare_publisher(session, key) for key in sorted(self.own_stats_keys)]
+        self.tokens = [bus.declare_alive(session, rig, cfg.component) for rig in cfg.presence_rigs]
+
+    # -- Zenoh threads: copy, hand over, count; never wait --------------------------------------------------
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        t0 = time.perf_counter()
+        recv_ns = time.time_ns()
+        if sample.kind != zenoh.SampleKind.PUT:
+            with self._lock:
+                self.ignored += 1
+            return
+        key = str(sample.key_expr)
+        payload = sample.payload.to_bytes()
+        self.writer.write(key, payload, recv_ns)
+        if self.mirror is not None:
+            parts = key.split("/", 3)
+            if len(parts) >= 3 and parts[2] in MIRRORED_KINDS:
+                self.mirror.offer(parts[2], key, payload, recv_ns)
+        spent = time.perf_counter() - t0  # how long the Zenoh thread was ours (stats: callback_s, _max_ms)
+        with self._lock:
+            self.received += key not in self.own_stats_keys
+            self.callback_s += spent
+            self.callback_max_s = max(self.callback_max_s, spent)
+
+    def _on_liveliness(self, sample: zenoh.Sample) -> None:
+        recv_ns = time.time_ns()
+        key = str(sample.key_expr)
+        joined = sample.kind == zenoh.SampleKind.PUT
+        parts = key.split("/")
+        rig = parts[1] if len(parts) > 1 else "unknown"
+        with self._lock:
+            (self.live.add if joined else self.live.discard)(key)
+            self.membership_events += 1
+        self.writer.write_event(membership_topic(rig), {
+            "event": "join" if joined else "leave", "component": parts[-1], "rig": rig, "key": key,
+        }, recv_ns=recv_ns)
+
+    # -- main thread ------------------------------------------------------------------------------------------
+    def stats(self, written_per_s: float) -> dict[str, bool | int | float | str]:
+        w = self.writer.stats()
+        paths = self.writer.paths
+        with self._lock:
+            values: dict[str, bool | int | float | str] = {
+                "received": self.received, "ignored": self.ignored, "membership_events": self.membership_events,
+                "live": len(self.live), "callback_s": self.callback_s, "callback_max_ms": self.callback_max_s * 1e3,
+            }
+            self.callback_max_s = 0.0
+        values.update({
+            "written": w["written"], "written_per_s": written_per_s, "flushed": w["flushed"],
+            "dropped": w["dropped"], "backlog": w["backlog"], "files": w["files"], "errors": w["errors"],
+            "unknown": w["unknown"], "writer_cpu_s": w["writer_cpu_s"],
+            "file": paths[-1].name[-200:] if paths else "",
+        })
+        if self.mirror is not None:
+            values.update({"mirror/offered": self.mirror.offered, "mirror/dropped": self.mirror.dropped,
+                           "mirror/written": self.mirror.mirrored, "mirror/backlog": self.mirror.backlog(),
+                           "mirror/errors": self.mirror.errors, **self.mirror.counter.snapshot("mirror/wire")})
+        return values
+
+    def publish_stats(self, written_per_s: float) -> None:
+        payload = wire.Stats(component=self.cfg.component, values=self.stats(written_per_s)).encode()
+        for pub in self.stats_pubs:
+            pub.put(payload)
+
+    def run(self, stop: threading.Event) -> None:
+        last_t, last_written = time.monotonic(), 0
+        while not stop.wait(max(0.0, last_t + self.cfg.stats_s - time.monotonic())):
+            now = time.monotonic()
+            written = self.writer.stats()["written"]
+            self.publish_stats((written - last_written) / max(now - last_t, 1e-9))
+            last_t, last_written = now, written
+
+    def close(self) -> None:
+        """Stop listening, mirror what is queued, finish the file."""
+        self._sub.undeclare()
+        self._alive_sub.undeclare()
+        if self.mirror is not None:
+            self.mirror.close()
+        self.writer.close()
+        for pub in self.stats_pubs:
+            pub.undeclare()
+        for token in self.tokens:
+            token.undeclare()
+
+
+def _positive_or_none(value: str) -> float | None:
+    x = float(value)
+    if x < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return None if x == 0 else x
+
+
+def parse_args(argv: list[str] | None = None) -> RecorderConfig:
+    d = RecorderConfig()
+    p = argparse.ArgumentParser(prog="python -m services.recorder", description=__doc__.splitlines()[0])
+    p.add_argument("--out", type=Path, default=d.out, help="folder for the .mcap files")
+    p.add_argument("--rig", choices=wire.RIGS, default=None, help="record facefind/<rig>/** only (default: all)")
+    p.add_argument("--id", dest="component", default=d.component, help="component id (stats and liveliness)")
+    p.add_argument("--connect", action="append", default=None, help="Zenoh endpoint (default tcp/127.0.0.1:7447)")
+    p.add_argument("--listen", action="append", default=None, help="Zenoh endpoint to listen on (peer mode)")
+    p.add_argument("--mode", choices=["client", "peer"], default=d.mode)
+    p.add_argument("--prefix", default=None, help="file name prefix (default <rig or all>-<start time>)")
+    p.add_argument("--no-mirrors", action="store_true", help="no Foxglove image/plot mirrors")
+    p.add_argument("--mirror-every", type=int, default=d.mirror_every, help="mirror every Nth segment per key")
+    p.add_argument("--flush-s", type=float, default=d.flush_s, help="flush interval (what a SIGKILL may lose)")
+    p.add_argument("--rotate-mb", type=_positive_or_none, default=d.rotate_mb, help="new file past this (0: never)")
+    p.add_argument("--rotate-s", type=_positive_or_none, default=d.rotate_s, help="new file after this (0: never)")
+    p.add_argument("--queue-messages", type=int, default=d.queue_messages, help="writer backlog bound (messages)")
+    p.add_argument("--queue-mb", type=float, default=d.queue_mb, help="writer backlog bound (MB)")
+    p.add_argument("--stats-s", type=float, default=d.stats_s, help="stats interval")
+    a = p.parse_args(argv)
+    if a.flush_s <= 0 or a.stats_s <= 0:
+        p.error("--flush-s and --stats-s must be > 0")
+    if a.mirror_every < 1 or a.queue_messages < 1 or a.queue_mb <= 0:
+        p.error("--mirror-every and --queue-messages must be >= 1, --queue-mb > 0")
+    try:
+        bus.stats_key("arm", a.component)
+    except ValueError as e:
+        p.error(str(e))
+    if a.mode == "client" and a.listen:
+        p.error("--listen needs --mode peer")
+    connect = tuple(a.connect) if a.connect else (() if a.mode == "peer" and a.listen else d.connect)
+    return RecorderConfig(
+        out=a.out, rig=a.rig, component=a.component, connect=connect, listen=tuple(a.listen or ()), mode=a.mode,
+        prefix=a.prefix, mirrors=not a.no_mirrors, mirror_every=a.mirror_every, flush_s=a.flush_s,
+        rotate_mb=a.rotate_mb, rotate_s=a.rotate_s, queue_messages=a.queue_messages, queue_mb=a.queue_mb,
+        stats_s=a.stats_s)
+
+
+def main(argv: list[str] | None = None) -> int:
+    cfg = parse_args(argv)
+    stop = threading.Event()
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop.set())
+    try:
+        session = bus.open_session(cfg.mode, connect=cfg.connect, listen=cfg.listen)
+    except zenoh.ZError as e:
+        print(f"recorder: cannot open a Zenoh session ({cfg.mode}, {list(cfg.connect)}): {e}", file=sys.stderr)
+        return 1
+    with session:
+        recorder = Recorder(cfg, session)
+        print(f"recorder: {cfg.key} -> {recorder.path_prefix}-NNNN.mcap (mirrors {'on' if cfg.mirrors else 'off'})",
+              flush=True)
+        try:
+            recorder.run(stop)
+        finally:
+            recorder.close()
+        s = recorder.stats(0.0)
+        print(f"recorder: stopped; {s['written']} messages written, {s['dropped']} dropped, "
+              f"files: {', '.join(str(p) for p in recorder.writer.paths) or 'none'}", flush=True)
+    return 0
