@@ -48,7 +48,8 @@ def _up(args) -> int:
     cfg = UpConfig(rig=args.rig, actors=args.actors, env=args.env or ("mixed" if args.rig == "ptz" else "replay"),
                    persons=args.persons, eval_persons=args.eval_persons, port=args.port, run_dir=args.run_dir,
                    until_success=args.until_success, time_budget=args.time_budget, record=not args.no_record,
-                   bridge=not args.no_bridge, learner_args=[x for s in (args.set or []) for x in ("--set", s)])
+                   bridge=not args.no_bridge, learner_args=[x for s in (args.set or []) for x in ("--set", s)],
+                   dataset=args.dataset, eval_every=args.eval_every)
     return run(cfg)
 
 
@@ -111,6 +112,8 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("--no-record", action="store_true", help="do not start the MCAP recorder")
     u.add_argument("--no-bridge", action="store_true", help="ptz: do not start the camera emulator and bridge")
     u.add_argument("--set", action="append", metavar="KEY=VALUE", help="learner DQNConfig override")
+    u.add_argument("--dataset", type=Path, default=None, help="capture for replay actors and the evaluator")
+    u.add_argument("--eval-every", type=int, default=5000, help="evaluator: every this many updates")
     u.set_defaults(func=_up)
 
     for name in SERVICES:

@@ -36,6 +36,7 @@ class UpConfig:
     bridge: bool = True  # ptz: the bridge on the emulated camera, collecting as one more actor
     learner_args: list[str] = field(default_factory=list)
     eval_every: int = 5000
+    dataset: Path | None = None  # a capture to use instead of rendering the default one
 
 
 def _actor_envs(cfg: UpConfig) -> list[str]:
@@ -127,7 +128,7 @@ def run(cfg: UpConfig) -> int:
     persons = parse_persons(cfg.persons)
     if cfg.eval_persons:
         persons = tuple(dict.fromkeys(persons + parse_persons(cfg.eval_persons)))
-    dataset = default_capture(cfg.rig, persons)
+    dataset = cfg.dataset or default_capture(cfg.rig, persons)
     cmds = commands(cfg, run_dir, dataset)
     (run_dir / "up.json").write_text(json.dumps({"config": {k: str(v) for k, v in cfg.__dict__.items()},
                                                   "commands": cmds}, indent=2))

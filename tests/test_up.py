@@ -1,0 +1,36 @@
+"""`facefind up` as a user runs it: every service comes up, the status table shows them, a time budget
+stops the run by itself, and no process is left behind."""
+
+import json
+import socket
+import subprocess
+import sys
+
+import pytest
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.timeout(200)
+def test_up_runs_every_service_and_stops_by_itself(tmp_path, small_ptz_capture):
+    run_dir = tmp_path / "run"
+    cmd = [sys.executable, "-m", "facefind_common.cli", "up", "--rig", "ptz", "--env", "replay",
+           "--dataset", str(small_ptz_capture), "--port", str(free_port()), "--run-dir", str(run_dir),
+           "--time-budget", "45", "--no-bridge", "--set", "learning_starts=200", "--set", "torch_threads=1",
+           "--eval-every", "100"]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=180)
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    assert "time budget 45 s reached" in out.stdout
+    # the non-interactive status table names every component
+    for name in ("learner", "actor-0", "actor-1"):
+        assert name in out.stdout, out.stdout[-2000:]
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["reason"].startswith("time budget")
+    assert (run_dir / "checkpoint" / "checkpoint.safetensors").exists()  # the learner checkpointed on SIGTERM
+    assert list((run_dir / "recording").glob("*.mcap"))
+    left = subprocess.run(["pgrep", "-af", str(run_dir)], capture_output=True, text=True).stdout.strip()
+    assert not left, left
