@@ -6,14 +6,19 @@ from __future__ import annotations
 
 import json
 import socket
+import subprocess
 import sys
 from pathlib import Path
 
 import jsonschema
 import pytest
 import yaml
+from synthetic import centred_at, make_capture
 
 from facefind_common import bus
+from facefind_common.capture import CaptureSpec
+from facefind_common.dataset import params_hash
+from facefind_common.grid import ptz_grid
 from facefind_common.procs import Child, stop_all
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -69,19 +74,26 @@ EXPECTED_COMPONENT = {"learner": "learner", "actor": "auto", "actor-sim": "actor
 
 
 @pytest.mark.timeout(240)
-def test_every_compose_command_runs_locally(tmp_path, small_ptz_capture):
+def test_every_compose_command_runs_locally(tmp_path):
     services = load(ROOT / "compose.yaml")["services"]
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     children: list[Child] = []
     try:
         children.append(Child("router", [sys.executable, "-m", "facefind_common.bus", "router", "--listen", endpoint],
                               tmp_path / "router.log"))
-        # The one-shot capture service: re-uses the capture the fixture made with the same parameters.
-        cap = local_argv(services["capture"]["command"], endpoint, tmp_path, small_ptz_capture)
-        assert "--out" in cap
+        # The one-shot capture service. Rendering the full ptz grid takes minutes, so a synthetic capture
+        # stamped with the same parameters is put where the command writes: the command must re-use it.
+        capture = tmp_path / "ptz-p0.mcap"
+        spec = CaptureSpec(rig="ptz", persons=(0,))
+        make_capture(capture, ptz_grid(), centred_at((13, 20), scale=0.05),
+                     meta_extra={"params_hash": params_hash(spec.params())})
+        cap = local_argv(services["capture"]["command"], endpoint, tmp_path, capture)
+        done = subprocess.run(cap, capture_output=True, text=True, timeout=120)
+        assert done.returncode == 0 and "capture:" in done.stdout, done.stdout + done.stderr
+        small_ptz_capture = capture
         with bus.open_session("client", connect=[endpoint], connect_timeout_s=20) as session:
             members = bus.Membership(session, "ptz")
-            for name, component in EXPECTED_COMPONENT.items():
+            for name in EXPECTED_COMPONENT:
                 argv = local_argv(services[name]["command"], endpoint, tmp_path, small_ptz_capture)
                 children.append(Child(name, argv, tmp_path / f"{name}.log"))
             want = {c for c in EXPECTED_COMPONENT.values() if c != "auto"}

@@ -257,6 +257,8 @@ class Actor:
                 self.handle_control()
 
     def close(self) -> None:
+        if self._fetch is not None:
+            self._fetch.join(3.0)  # a get() in flight holds the session: closing under it raises "Already borrowed"
         for x in (*self.control, self.learner_stats, self.members, self.weights):
             x.close()
         for p in (self.pub_transitions, self.pub_episodes, self.pub_stats):
