@@ -12,15 +12,6 @@ from facefind_common.network import QNetwork
 from facefind_common.replay import Batch
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    # 2 threads collapse when the 2-core machine is shared (bench/learner.py); restore for other modules.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def batch(seed: int) -> Batch:
     rng = np.random.default_rng(seed)
     return Batch(obs=rng.integers(0, 256, (8, 84, 84), dtype=np.uint8), actions=rng.integers(0, 8, 8),

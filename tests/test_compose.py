@@ -5,7 +5,6 @@ the volumes to temp folders: each service must come up (its liveliness token app
 from __future__ import annotations
 
 import json
-import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -13,6 +12,7 @@ from pathlib import Path
 import jsonschema
 import pytest
 import yaml
+from netutil import free_port
 from synthetic import centred_at, make_capture
 
 from facefind_common import bus
@@ -48,11 +48,6 @@ def test_compose_uses_the_official_router_and_one_facefind_image():
             assert "tcp/router:7447" in cmd, name
         assert s.get("restart") in ("unless-stopped", "always", "on-failure", "no"), name
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def local_argv(command: list[str], endpoint: str, tmp: Path, capture: Path) -> list[str]:

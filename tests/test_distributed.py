@@ -5,21 +5,16 @@ from its checkpoint, its weights version continues, and the surviving actor take
 from __future__ import annotations
 
 import signal
-import socket
 import time
 
 import pytest
+from netutil import free_port
 
 from facefind_common import bus, wire
 from facefind_common.procs import Child, service_argv, stop_all
 
 pytestmark = pytest.mark.timeout(280)
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def wait_for(predicate, timeout: float, poll: float = 0.2):

@@ -20,15 +20,6 @@ from facefind_common.dqn import (
 )
 from facefind_common.replay import Batch, Segment
 
-
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    # 2 threads collapse when the 2-core machine is shared (bench/learner.py); restore for other modules.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
 GAMMA = 0.9
 TARGET_ROW = torch.tensor([0.1, 0.5, -0.2, 0.0, 0.0, 0.0, 0.0, 0.3])  # Q_target(s', .) for every s'
 

@@ -4,15 +4,6 @@ import torch
 from facefind_common.network import QNetwork, fingerprint
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    # 2 threads collapse when the 2-core machine is shared (bench/learner.py); restore for other modules.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def conv_params(c_in, c_out, k):
     return c_out * c_in * k * k + c_out
 

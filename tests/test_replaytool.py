@@ -9,7 +9,6 @@ import argparse
 import contextlib
 import io
 import json
-import socket
 import threading
 import time
 from collections.abc import Iterator
@@ -18,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
+from netutil import free_port
 from PIL import Image
 
 from facefind_common import bus, mcaplog, replaytool, wire
@@ -26,11 +26,6 @@ from facefind_common.mcaplog import LoggedMessage, McapLogWriter
 pytestmark = pytest.mark.timeout(90)
 BASE_NS = 1_600_000_000_000_000_000  # in the past: the writer's closing drops record comes last
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def run_cli(*argv: str) -> tuple[int, str]:

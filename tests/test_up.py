@@ -2,17 +2,11 @@
 stops the run by itself, and no process is left behind."""
 
 import json
-import socket
 import subprocess
 import sys
 
 import pytest
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from netutil import free_port
 
 
 @pytest.mark.timeout(200)
