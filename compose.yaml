@@ -38,15 +38,20 @@ services:
     command: ["python", "-m", "services.learner", "--rig", "ptz", "--connect", "tcp/router:7447",
               "--run-dir", "/runs/ptz"]
     healthcheck:
-      test: ["CMD", "test", "-f", "/runs/ptz/learner.json"]
-      interval: 10s
-      timeout: 5s
-      retries: 6
+      test: ["CMD", "facefind", "alive", "learner", "--rig", "ptz", "--connect", "tcp/router:7447"]
+      interval: 15s
+      timeout: 10s
+      retries: 4
 
   actor:
     <<: *facefind
     command: ["python", "-m", "services.actor", "--rig", "ptz", "--connect", "tcp/router:7447",
-              "--env", "replay", "--dataset", "/data/ptz-p0.mcap", "--epsilon", "linear"]
+              "--env", "replay", "--dataset", "/data/ptz-p0.mcap", "--epsilon", "linear", "--id", "auto"]
+    healthcheck:
+      test: ["CMD", "facefind", "alive", "auto", "--rig", "ptz", "--connect", "tcp/router:7447"]
+      interval: 15s
+      timeout: 10s
+      retries: 4
 
   actor-sim:
     <<: *facefind
@@ -62,6 +67,27 @@ services:
     <<: *facefind
     command: ["python", "-m", "services.recorder", "--rig", "ptz", "--connect", "tcp/router:7447",
               "--out", "/runs/ptz/recording"]
+
+  camera-emulator:
+    <<: *facefind
+    depends_on: []
+    command: ["python", "-m", "services.ptz_bridge.simcam", "--host", "0.0.0.0", "--persons", "0",
+              "--time-scale", "0.25"]
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8080/state')"]
+      interval: 10s
+      timeout: 5s
+      retries: 6
+
+  bridge:
+    <<: *facefind
+    depends_on:
+      router:
+        condition: service_started
+      camera-emulator:
+        condition: service_started
+    command: ["python", "-m", "services.ptz_bridge", "--connect", "tcp/router:7447", "--mode", "collect",
+              "--camera", "visca-udp://camera-emulator:52381", "--video", "http://camera-emulator:8080/stream.mjpg"]
 
 volumes:
   data:

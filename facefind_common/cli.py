@@ -56,7 +56,7 @@ def _up(args) -> int:
 # Services also run as `facefind <service> ...`: the arguments go to the service unchanged.
 SERVICES = {"actor": "services.actor.__main__", "learner": "services.learner.learner",
             "recorder": "services.recorder.__main__", "bridge": "services.ptz_bridge.__main__",
-            "camera-emulator": "services.ptz_bridge.emulator", "router": "facefind_common.bus"}
+            "camera-emulator": "services.ptz_bridge.simcam", "router": "facefind_common.bus"}
 
 
 def _alive(args) -> int:

@@ -64,7 +64,9 @@ def commands(cfg: UpConfig, run_dir: Path, dataset: Path | None = None) -> dict[
                                     "--eval-every", str(cfg.eval_every),
                                     *(["--eval-persons", cfg.eval_persons] if cfg.eval_persons else []))
     if cfg.rig == "ptz" and cfg.bridge:
-        out["camera-emulator"] = service_argv("services.ptz_bridge.emulator", "--persons", cfg.persons)
+        # The emulated EVI-D70 renders the pybullet ptz scene; 4x faster moves than the real camera.
+        out["camera-emulator"] = service_argv("services.ptz_bridge.simcam", "--persons", cfg.persons,
+                                              "--time-scale", "0.25")
         out["bridge"] = service_argv("services.ptz_bridge", *c, "--mode", "collect")
     return out
 

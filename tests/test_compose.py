@@ -44,7 +44,7 @@ def test_compose_uses_the_official_router_and_one_facefind_image():
     assert images == {"facefind:latest"}
     for name, s in services.items():
         cmd = " ".join(s.get("command", []))
-        if name not in ("router", "capture"):
+        if name not in ("router", "capture", "camera-emulator"):
             assert "tcp/router:7447" in cmd, name
         assert s.get("restart") in ("unless-stopped", "always", "on-failure", "no"), name
 
@@ -54,7 +54,8 @@ def local_argv(command: list[str], endpoint: str, tmp: Path, capture: Path) -> l
     """A compose command as a local command line: loopback router, temp volumes, this interpreter."""
     out = []
     for arg in command:
-        arg = arg.replace("tcp/router:7447", endpoint)
+        arg = arg.replace("tcp/router:7447", endpoint).replace("camera-emulator:", "127.0.0.1:")
+        arg = "127.0.0.1" if arg == "0.0.0.0" else arg
         arg = arg.replace("/data/ptz-p0.mcap", str(capture)).replace("/runs/", f"{tmp}/runs/")
         out.append(arg)
     if out[0] == "facefind":
@@ -65,7 +66,7 @@ def local_argv(command: list[str], endpoint: str, tmp: Path, capture: Path) -> l
 
 
 EXPECTED_COMPONENT = {"learner": "learner", "actor": "auto", "actor-sim": "actor-sim", "evaluator": "evaluator",
-                      "recorder": "recorder"}
+                      "recorder": "recorder", "camera-emulator": None, "bridge": "bridge"}
 
 
 @pytest.mark.timeout(240)
@@ -91,7 +92,7 @@ def test_every_compose_command_runs_locally(tmp_path):
             for name in EXPECTED_COMPONENT:
                 argv = local_argv(services[name]["command"], endpoint, tmp_path, small_ptz_capture)
                 children.append(Child(name, argv, tmp_path / f"{name}.log"))
-            want = {c for c in EXPECTED_COMPONENT.values() if c != "auto"}
+            want = {c for c in EXPECTED_COMPONENT.values() if c not in ("auto", None)}
             ok = members.wait_until(lambda live: want <= live and any(c.startswith("actor-") and c != "actor-sim"
                                                                      for c in live), 180)
             assert ok, (members.live, {c.name: c.tail(5) for c in children})

@@ -16,6 +16,8 @@ import threading
 import time
 from pathlib import Path
 
+import torch
+
 from facefind_common import bus
 from facefind_common.grid import ptz_grid
 from facefind_common.mdp import DetectorConfig
@@ -23,7 +25,7 @@ from facefind_common.visca import MODELS, ViscaError
 from services.actor.actor import ActorConfig
 
 from .bridge import COMPONENT, RIG, Bridge, BridgeConfig, CameraWorld, WorldConfig, sub_grid, sweep
-from .driver import DriverConfig, PTZCamera
+from .driver import DriverConfig, PTZCamera, open_transport
 from .frames import FreshConfig, Grabber
 
 log = logging.getLogger("services.ptz_bridge")
@@ -99,9 +101,7 @@ def open_camera(args, stop: threading.Event, timeout: float | None) -> PTZCamera
     while not stop.is_set():
         try:
             return PTZCamera(args.camera, MODELS[args.model], args.address, driver)
-        except (ViscaError, OSError, ValueError) as e:
-            if isinstance(e, ValueError) and not isinstance(e, ViscaError):
-                raise  # a malformed URL will not get better
+        except (ViscaError, OSError) as e:
             if deadline is not None and time.monotonic() + backoff > deadline:
                 log.error("camera %s: %s", args.camera, e)
                 return None
@@ -139,6 +139,12 @@ def _run(args, stop: threading.Event) -> int:
         except ValueError as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
+    try:
+        open_transport(args.camera)  # a malformed URL will not get better by retrying
+    except ValueError as e:
+        print(f"error: --camera: {e}", file=sys.stderr)
+        return 2
+    torch.set_num_threads(1)  # one 84x84 frame per step: more threads only cost the other services CPU
     timeout = args.connect_timeout if args.connect_timeout is not None else (30.0 if args.mode == "sweep" else None)
     camera = open_camera(args, stop, timeout)
     if camera is None:

@@ -385,7 +385,7 @@ def episode_arrays(ep: Episode) -> dict[str, np.ndarray]:
 class BridgeConfig:
     start_attempts: int = 50  # random start poses tried until one shows no centred face
     recover_backoff_s: float = 1.0  # between recovery attempts after an abort, doubling up to 30 s
-    find_max_steps: int = MAX_STEPS
+    find_max_steps: int = MAX_STEPS  # a find query's default (?max_steps= overrides it)
     timing_window: int = 200  # steps the step-time figures in Stats are taken over
 
 
@@ -407,6 +407,7 @@ class Bridge(Actor):
         self._last_stats = time.monotonic()
         self._steps_at_stats = 0
         self._recover_backoff = config.recover_backoff_s
+        self._failed = False  # the last episode or start was aborted: recover before the next one
 
     # -- acting ------------------------------------------------------------------------------------------------
     def choose_epsilon_greedy(self, obs: Observation) -> tuple[int, int]:
@@ -520,8 +521,7 @@ class Bridge(Actor):
         world = self.world
         saved = world.config
         try:
-            if max_steps is not None:
-                world.config = dataclasses.replace(saved, max_steps=max_steps)
+            world.config = dataclasses.replace(saved, max_steps=max_steps or self.config.find_max_steps)
             start = world.reset(world.locate() if world.flat is None else world.flat)
             if start.success:
                 ep = Episode(start, outcome="success", reason="already_centred")
@@ -592,18 +592,20 @@ class Bridge(Actor):
             self.maybe_publish_stats()
             if self.cfg.max_episodes is not None and self.episode_id >= self.cfg.max_episodes:
                 break
-            if self.world.flat is None and self.episode_id and not self.recover():
+            if self._failed and not self.recover():
                 continue
             try:
                 start = self.random_start()
             except CameraStuck as e:
                 log.warning("start pose: %s", e)
                 self.aborted[e.reason] += 1
-                self.episode_id += 1
+                self._failed = True
                 continue
             if start is None:
                 continue
-            self.record(run_episode(self.world, self.choose_epsilon_greedy, start, self.between_steps))
+            episode = run_episode(self.world, self.choose_epsilon_greedy, start, self.between_steps)
+            self._failed = episode.aborted
+            self.record(episode)
         self.maybe_publish_stats(force=True)
 
     def run_find(self) -> None:
