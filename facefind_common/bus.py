@@ -245,6 +245,9 @@ class Inbox:
     def _on_sample(self, sample: zenoh.Sample) -> None:
         if self._closed or sample.kind != zenoh.SampleKind.PUT:
             return
+        if self._queue.full():  # drop before copying the payload (150 kB per transitions segment)
+            self.counter.count("inbox_full", f"inbox {self.key} full")
+            return
         try:
             self._queue.put_nowait((str(sample.key_expr), sample.payload.to_bytes()))
         except queue.Full:

@@ -146,7 +146,7 @@ def run(args) -> int:
             post["eval"] = (f"succ {last_eval['success_rate']:.2f} steps {last_eval['avg_steps']:.1f} "
                             f"gap {last_eval['gap'] or float('nan'):.2f} @{last_eval['updates']}")
         bar.set_postfix(post, refresh=True)
-        if args.until_success and last_eval.get("success_rate", 0) >= args.until_success:
+        if args.until_success is not None and last_eval.get("success_rate", 0) >= args.until_success:
             raise _ReachedLevel
 
     eval_fn = make_eval_fn(eval_env, log=lambda row: log({**row, "wall_s": time.perf_counter() - t0}),

@@ -81,14 +81,14 @@ class StatusBoard:
         self.members = bus.Membership(session, rig)
         self.latest: dict[str, dict] = {}
         self.last_eval: wire.EvalResult | None = None
-        self.eval_history: list[wire.EvalResult] = []
+        self.eval_history: list[tuple[float, wire.EvalResult]] = []  # (monotonic time seen, result)
 
     def poll(self) -> None:
         for m in self.stats.drain():
             self.latest[m.component] = m.values
         for e in self.evals.drain():
             self.last_eval = e
-            self.eval_history.append(e)
+            self.eval_history.append((time.monotonic(), e))
 
     def render(self, elapsed: float) -> str:
         live = self.members.live
@@ -176,7 +176,8 @@ def run(cfg: UpConfig) -> int:
             board.poll()
             summary = {"reason": reason, "wall_s": time.monotonic() - t0,
                        "evals": [{"iteration": e.iteration, "success_rate": e.success_rate, "avg_steps": e.avg_steps,
-                                  "avg_reward": e.avg_reward, "gap": e.optimality_gap} for e in board.eval_history]}
+                                  "avg_reward": e.avg_reward, "gap": e.optimality_gap, "wall_s": t - t0}
+                                 for t, e in board.eval_history]}
             (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
             board.close()
     finally:

@@ -1,0 +1,245 @@
+"""Wall time to a success level on held-out starts: the distributed system against the single-process trainer.
+
+For each env (live sim, replay of a capture), on this machine, one after the other in one invocation:
+  up:    `facefind up --rig arm --actors 2 --env ENV --until-success L --no-record --dataset CAPTURE`
+         (router, learner, 2 actors, evaluator); time = runs/.../summary.json wall_s when its reason is
+         "eval success ..." (up polls evals once a second and its clock starts before the services do);
+  train: `facefind train --rig arm --env ENV --until-success L --dataset CAPTURE`; time = wall_s of the first
+         eval row in metrics.jsonl with success_rate >= L (its clock starts once the envs are built).
+Both get the same --set DQNConfig overrides and evaluate every --eval-every updates on the capture's
+held-out starts (100 greedy episodes, the paper's protocol). Printed: a table and, per env, the ratio
+up / train (< 1: the distributed system gets there sooner).
+
+What still differs, by design of the two systems: up's actors use Ape-X per-actor epsilons (0.4, 0.4^8 for 2
+actors) and the learner enforces the replay ratio (8 = batch 32 / update every 4, train's own ratio); up's
+evaluator runs beside training (its first round is on the initial weights), train's pauses it.
+
+--budget S caps each run: up gets --time-budget S, train is interrupted (SIGINT) after S seconds. A run that
+does not reach the level reports its best eval and the ratio becomes a bound or n/a.
+
+    .venv/bin/python bench/time_to_level.py                          # 4 runs, tens of minutes on 2 cores
+    .venv/bin/python bench/time_to_level.py --budget 60              # a smoke run of the plumbing
+    .venv/bin/python bench/time_to_level.py --envs replay --set lr=3e-4 --eval-every 2500
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from facefind_common.procs import Child  # noqa: E402
+
+RIG = "arm"
+GRACE_S = 60.0  # up: start-up and the orderly stop (up gives its services 20 s) on top of the budget
+PROGRESS_EVERY_S = 60.0
+
+
+@dataclass
+class Outcome:
+    env: str
+    system: str
+    run_dir: str
+    reached: bool
+    time_s: float | None  # wall time to the level, by the system's own clock; None: not reached
+    process_wall_s: float  # launch to exit, as this script saw it
+    reason: str
+    evals: list[dict] = field(default_factory=list)  # {"updates", "success_rate", "wall_s" (train only)}
+
+    def best(self) -> dict | None:
+        return max(self.evals, key=lambda e: e["success_rate"], default=None)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def facefind(*args: str) -> list[str]:
+    return [sys.executable, "-m", "facefind_common.cli", *args]
+
+
+def last_line_with(path: Path, needle: str) -> str:
+    if not path.exists():
+        return ""
+    lines = [ln.strip() for ln in path.read_text(errors="replace").splitlines() if needle in ln]
+    return lines[-1] if lines else ""
+
+
+def supervise(child: Child, deadline_s: float, on_deadline: int, progress) -> tuple[float, bool]:
+    """Waits for `child` to exit by itself, sending `on_deadline` after deadline_s (then SIGKILL 60 s later).
+    Returns (wall seconds, whether the deadline signal was sent)."""
+    t0 = time.monotonic()
+    signalled = False
+    next_progress = t0 + PROGRESS_EVERY_S
+    while True:
+        try:
+            child.proc.wait(timeout=1.0)
+            break
+        except subprocess.TimeoutExpired:
+            pass
+        now = time.monotonic()
+        if now >= next_progress:
+            print(f"    {now - t0:6.0f} s  {progress()}", flush=True)
+            next_progress += PROGRESS_EVERY_S
+        if not signalled and now - t0 >= deadline_s:
+            child.signal(on_deadline)
+            signalled = True
+        if signalled and now - t0 >= deadline_s + 60:
+            child.proc.kill()
+            child.proc.wait(10)
+            break
+    child.stop(1)  # closes the log (the process is gone)
+    return time.monotonic() - t0, signalled
+
+
+def run_up(env: str, args, run_dir: Path, sets: list[str]) -> Outcome:
+    argv = facefind("up", "--rig", RIG, "--actors", str(args.actors), "--env", env, "--persons", args.persons,
+                    "--until-success", str(args.level), "--no-record", "--dataset", str(args.dataset),
+                    "--time-budget", str(args.budget), "--run-dir", str(run_dir), "--port", str(free_port()),
+                    "--eval-every", str(args.eval_every), *sets)
+    log = run_dir.parent / f"{run_dir.name}.log"
+    child = Child(f"up-{env}", argv, log)
+    wall, killed = supervise(child, args.budget + GRACE_S, signal.SIGTERM, lambda: last_line_with(log, "eval"))
+    summary_path = run_dir / "summary.json"
+    if not summary_path.exists():
+        return Outcome(env, "up", str(run_dir), False, None, wall,
+                       f"no summary.json (rc {child.proc.returncode}); log tail:\n{child.tail()}")
+    summary = json.loads(summary_path.read_text())
+    reached = summary["reason"].startswith("eval success")
+    evals = [{"updates": e["iteration"], "success_rate": e["success_rate"]} for e in summary["evals"]]
+    reason = summary["reason"] + (" (killed by the bench after budget + grace)" if killed else "")
+    return Outcome(env, "up", str(run_dir), reached, summary["wall_s"] if reached else None, wall, reason, evals)
+
+
+def train_evals(run_dir: Path) -> list[dict]:
+    path = run_dir / "metrics.jsonl"
+    if not path.exists():
+        return []
+    rows = []
+    for line in path.read_text().splitlines():
+        with contextlib.suppress(ValueError):  # a line cut short by a kill
+            rows.append(json.loads(line))
+    # eval rows carry the update count as "iteration" (EvalResult's name for it)
+    return [{"updates": r["iteration"], "success_rate": r["success_rate"], "wall_s": r["wall_s"]}
+            for r in rows if r.get("kind") == "eval"]
+
+
+def run_train(env: str, args, run_dir: Path, sets: list[str]) -> Outcome:
+    argv = facefind("train", "--rig", RIG, "--env", env, "--persons", args.persons, "--dataset", str(args.dataset),
+                    "--until-success", str(args.level), "--run-dir", str(run_dir),
+                    "--set", f"eval_every_updates={args.eval_every}", *sets)
+    log = run_dir.parent / f"{run_dir.name}.log"
+    child = Child(f"train-{env}", argv, log)
+
+    def progress() -> str:
+        evals = train_evals(run_dir)
+        return f"eval @ {evals[-1]['updates']}: success {evals[-1]['success_rate']:.2f}" if evals else "no eval yet"
+
+    # SIGINT: train's KeyboardInterrupt path closes its metrics and recording cleanly.
+    wall, interrupted = supervise(child, args.budget, signal.SIGINT, progress)
+    evals = train_evals(run_dir)
+    hit = next((e for e in evals if e["success_rate"] >= args.level), None)
+    rc = child.proc.returncode
+    if hit is not None:
+        reason = f"eval success {hit['success_rate']:.2f} >= {args.level} at update {hit['updates']}"
+    elif interrupted:
+        reason = f"budget {args.budget:.0f} s reached (interrupted)"
+    elif rc == 0:
+        reason = "total_env_steps done without reaching the level"
+    else:
+        reason = f"exited rc {rc}; log tail:\n{child.tail()}"
+    return Outcome(env, "train", str(run_dir), hit is not None, hit["wall_s"] if hit else None, wall, reason, evals)
+
+
+def ratio(up: Outcome | None, train: Outcome | None) -> str:
+    """up / train time to the level, or the bound the runs allow."""
+    if up is None or train is None:
+        return "n/a (not both run)"
+    if up.reached and train.reached:
+        r = up.time_s / train.time_s
+        return f"{r:.2f}  ({'up' if r < 1 else 'train'} {max(r, 1 / r):.2f}x faster)"
+    if up.reached:
+        return f"< {up.time_s / train.process_wall_s:.2f}  (train did not reach it in {train.process_wall_s:.0f} s)"
+    if train.reached:
+        return f"> {up.process_wall_s / train.time_s:.2f}  (up did not reach it in {up.process_wall_s:.0f} s)"
+    return "n/a (neither reached the level)"
+
+
+def print_table(outcomes: list[Outcome], level: float) -> None:
+    print(f"\n{'env':<7}{'system':<7}{'reached':>8}{f'time to {level:g} (s)':>18}{'process (s)':>12}"
+          f"{'evals':>6}  {'best success @ update':<24}reason")
+    for o in outcomes:
+        best = o.best()
+        best_s = f"{best['success_rate']:.2f} @ {best['updates']}" if best else "-"
+        time_s = f"{o.time_s:.0f}" if o.time_s is not None else "-"
+        print(f"{o.env:<7}{o.system:<7}{'yes' if o.reached else 'no':>8}{time_s:>18}{o.process_wall_s:>12.0f}"
+              f"{len(o.evals):>6}  {best_s:<24}{o.reason}")
+
+
+def main() -> int:
+    from facefind_common.capture import CaptureSpec, parse_persons
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--budget", type=float, default=3600.0, metavar="S", help="cap on each run, seconds")
+    p.add_argument("--level", type=float, default=0.9, help="eval success rate to reach")
+    p.add_argument("--envs", default="sim,replay", help="comma list of sim, replay")
+    p.add_argument("--systems", default="up,train", help="comma list of up, train, in run order")
+    p.add_argument("--actors", type=int, default=2, help="up: actor processes")
+    p.add_argument("--persons", default="0")
+    p.add_argument("--dataset", type=Path, default=None,
+                   help="capture (default: the `facefind capture --rig arm --persons P` one)")
+    p.add_argument("--eval-every", type=int, default=5000, help="updates between evals (both systems)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="DQNConfig override (both)")
+    p.add_argument("--out", type=Path, default=None, help="runs land here (default runs/ttl-<time>)")
+    args = p.parse_args()
+    envs = [e for e in args.envs.split(",") if e]
+    systems = [s for s in args.systems.split(",") if s]
+    if not set(envs) <= {"sim", "replay"} or not set(systems) <= {"up", "train"}:
+        p.error("--envs takes sim,replay and --systems up,train")
+    if any(s.startswith("eval_every_updates=") for s in args.set):
+        p.error("use --eval-every (it sets both systems' eval period)")
+    os.chdir(REPO)  # the services run as `python -m services.<name>` from the repository root
+    args.dataset = (args.dataset or CaptureSpec(rig=RIG, persons=parse_persons(args.persons)).default_path()).resolve()
+    if not args.dataset.exists():
+        p.error(f"{args.dataset} is missing; make it with: facefind capture --rig {RIG} --persons {args.persons}")
+    out = (args.out or Path("runs") / f"ttl-{time.strftime('%Y%m%d-%H%M%S')}").resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    sets = [x for s in args.set for x in ("--set", s)]
+    print(f"time to success {args.level} on held-out starts; capture {args.dataset}; budget {args.budget:.0f} s "
+          f"per run; overrides {args.set or 'none'}; eval every {args.eval_every} updates; runs in {out}; "
+          "load average {:.1f} {:.1f} {:.1f}".format(*os.getloadavg()), flush=True)
+
+    outcomes: list[Outcome] = []
+    for env in envs:
+        for system in systems:
+            run_dir = out / f"{env}-{system}"
+            print(f"  {system} --env {env} -> {run_dir}", flush=True)
+            runner = run_up if system == "up" else run_train
+            outcome = runner(env, args, run_dir, sets)
+            outcomes.append(outcome)
+            print(f"    done in {outcome.process_wall_s:.0f} s: {outcome.reason}", flush=True)
+            (out / "results.json").write_text(json.dumps([asdict(o) for o in outcomes], indent=2))
+
+    print_table(outcomes, args.level)
+    for env in envs:
+        pick = {o.system: o for o in outcomes if o.env == env}
+        print(f"ratio up/train, {env}: {ratio(pick.get('up'), pick.get('train'))}")
+    print("load average at end: {:.1f} {:.1f} {:.1f}".format(*os.getloadavg()))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
