@@ -32,11 +32,13 @@ class DQNConfig:
     n_actions: int = N_ACTIONS  # [paper] Table 1: 8 actions
     dueling: bool = False  # [ours, off] Wang et al. 2016 head; the paper's net is the plain one (Fig. 3)
     loss: str = "mse"  # [paper] squared TD error. "huber" [ours, off]: Mnih 2015's error clipping
-    gamma: float = 0.99  # [ours] Mnih 2015. Episodes are capped at 20 steps, so the horizon is short anyway
+    # [ours] 0.9: episodes are capped at 20 steps and the BFS optimum is 3-4 steps. Measured: at 0.99 the arm
+    # run's mean Q rose to 1.9 (above the best return, 1.0) and greedy success fell to 0 by 7.5k updates.
+    gamma: float = 0.9
     double_dqn: bool = False  # [ours, off] van Hasselt 2016: online net picks a', target net rates it
     n_step: int = 1  # [ours, off at 1] paper: one-step (s, a, r, s'); Ape-X/Rainbow use 3
     # --- optimiser ---
-    lr: float = 1e-4  # [ours] Adam at 1e-4 (CleanRL's Atari DQN); the paper names no optimiser
+    lr: float = 2.5e-4  # [ours] Adam at Mnih 2015's 2.5e-4; the paper names no optimiser
     adam_eps: float = 1.5e-4  # [ours] Rainbow (Hessel 2018): a larger eps steadies Adam at batch 32
     max_grad_norm: float | None = 10.0  # [ours] safety net (SB3 DQN); rewards lie in [-1, 1], rarely active
     batch_size: int = 32  # [ours] Mnih 2015
@@ -48,13 +50,13 @@ class DQNConfig:
     priority_eps: float = 1e-6  # [ours] keeps zero-error transitions sampleable
     segment_len: int = 64  # [ours] longest segment; the paper's 20-step cap means one segment per episode
     # --- schedule ---
-    total_env_steps: int = 200_000  # [ours] the paper gives no run length; 50k updates = 10 evaluations
-    learning_starts: int = 5_000  # [ours] replay transitions before the first update (Mnih: 50k of 1M)
-    update_every: int = 4  # [ours] env steps per update (Mnih 2015)
-    target_update_period: int = 1_000  # [paper: a target net] [ours: period] in updates; CleanRL's 1000
+    total_env_steps: int = 40_000  # [ours] the paper gives no run length; paper level came at 2.5k updates
+    learning_starts: int = 2_000  # [ours] replay transitions before the first update (~200 random episodes)
+    update_every: int = 1  # [ours] env steps per update: replay steps are nearly free, updates are the cost
+    target_update_period: int = 500  # [paper: a target net] [ours: period] in updates
     eps_start: float = 1.0  # [ours] Mnih 2015
     eps_end: float = 0.05  # [ours] between Mnih's 0.1 and CleanRL's 0.01
-    eps_decay_steps: int = 50_000  # [ours] env steps: first quarter of training (CleanRL uses 10%-50%)
+    eps_decay_steps: int = 12_000  # [ours] env steps: the first 30% of the run (CleanRL uses 10%-50%)
     apex_eps: float = 0.4  # [ours] Ape-X per-actor epsilon base (Horgan 2018)
     apex_alpha: float = 7.0  # [ours] Ape-X per-actor epsilon exponent (Horgan 2018)
     # --- bookkeeping (may change on resume) ---

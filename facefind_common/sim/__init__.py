@@ -9,5 +9,9 @@ from .persons import N_PERSONS, PARTS, person_spec
 from .rigs import ArmRig, ArmRigConfig, PtzRig, PtzRigConfig, make_rig
 from .scene import RenderedFrame
 
-__all__ = ["N_PERSONS", "PARTS", "ArmRig", "ArmRigConfig", "PtzRig", "PtzRigConfig", "RenderedFrame",
+# Part of every capture's parameter hash: bump it whenever a change would alter rendered frames, so old
+# captures are re-rendered instead of re-used.
+SCENE_VERSION = 1
+
+__all__ = ["SCENE_VERSION", "N_PERSONS", "PARTS", "ArmRig", "ArmRigConfig", "PtzRig", "PtzRigConfig", "RenderedFrame",
            "make_rig", "person_spec"]

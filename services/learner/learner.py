@@ -6,7 +6,7 @@ Zenoh BLOCK put ever waits near its 5 s limit:
   drain the inbox -> replay;  while the replay ratio allows: sample, update;  every K updates publish the
   weights;  every N updates and on SIGTERM checkpoint;  every second publish Stats (with the ingest credit).
 
-Replay ratio = samples drawn / transitions inserted (batch 32, one update per 4 env steps = 8, the
+Replay ratio = samples drawn / transitions inserted (batch 32, one update per env step = 32, the
 single-process default), enforced here so that learning does not change with the number of actors. The
 learner also publishes `wanted_transitions`, the inserts it can use; actors throttle to their share, so on
 a shared machine they do not burn the cores the learner needs (with a live sim they never catch up anyway).
@@ -42,7 +42,7 @@ class LearnerConfig:
     run_dir: Path = Path("runs/learner")
     connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
     mode: str = "client"
-    replay_ratio: float = 8.0  # samples per inserted transition (batch 32 / update_every 4)
+    replay_ratio: float = 32.0  # samples per inserted transition = batch 32 / update_every 1, as facefind train
     publish_every: int = 100  # updates between weights messages (divides the evaluator's 5000)
     checkpoint_every: int = 5_000
     stats_every_s: float = 0.25  # also the actors' throttle signal
