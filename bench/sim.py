@@ -2,7 +2,8 @@
 
     python bench/sim.py                 # frames/s per core: render, render+detect (arm 320x240, ptz 780x480)
     python bench/sim.py --coverage      # per rig and person: % grid poses with a detection / a success
-    python bench/sim.py --arm-visibility  # poses where a visible xArm6 would enter its own camera's view
+    python bench/sim.py --arm-visibility  # IK residual over the arm grid; poses where the arm enters its view
+    python bench/sim.py --detector-options  # detect cost under other DetectorConfig values (for the 60 fps goal)
 
 Coverage is exact over the full grid except for poses whose face centre projects more than one face-width
 outside the frame: those are checked at 1 in --fp-stride and reported as false-positive counts (a face
@@ -25,7 +26,7 @@ from tqdm import tqdm
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from facefind_common.mdp import MAX_STEPS, FaceDetector, is_success  # noqa: E402
+from facefind_common.mdp import MAX_STEPS, DetectorConfig, FaceDetector, is_success  # noqa: E402
 from facefind_common.sim import ArmRig, ArmRigConfig, make_rig  # noqa: E402
 
 
@@ -51,14 +52,18 @@ def speed(rig_name: str, frames: int, person: int) -> None:
     views = [rig.view(pose) for pose in poses]
     rig.render(poses[0])  # warm up
     t_render, t_detect, t_paint, t_parts = [], [], [], []
-    rgbs = []
+    cpu_render = cpu_detect = 0.0
     for pose, (eye, fw, up) in zip(poses, views, strict=True):
+        c0 = time.process_time()
         t = time.perf_counter()
         frame = rig.render(pose)
         t_render.append(time.perf_counter() - t)
+        c1 = time.process_time()
         t = time.perf_counter()
         det.detect(frame.rgb)
         t_detect.append(time.perf_counter() - t)
+        cpu_render += c1 - c0
+        cpu_detect += time.process_time() - c1
         # Pieces of render(), timed again on their own.
         seg = rig.scene.last_segmentation
         buf = frame.rgb.copy()
@@ -68,14 +73,18 @@ def speed(rig_name: str, frames: int, person: int) -> None:
         t = time.perf_counter()
         rig.scene.parts_mask(seg)
         t_parts.append(time.perf_counter() - t)
-        rgbs.append(frame.rgb)
     r, d = np.mean(t_render), np.mean(t_detect)
+    # CPU time counts only while this process runs, so it holds on a machine shared with other jobs.
+    cr, cd = cpu_render / frames, cpu_detect / frames
     print(f"{line}\n  render {1e3 * r:.2f} ms ({1 / r:.0f} frames/s) = getCameraImage ~"
           f"{1e3 * (r - np.mean(t_paint) - np.mean(t_parts)):.2f} + room backdrop {1e3 * np.mean(t_paint):.2f}"
           f" + parts mask {1e3 * np.mean(t_parts):.2f} ms\n"
           f"  detect {1e3 * d:.2f} ms (median {1e3 * np.median(t_detect):.2f}, max {1e3 * np.max(t_detect):.1f})\n"
-          f"  render+detect {1e3 * (r + d):.2f} ms = {1 / (r + d):.1f} frames/s per core;"
-          f" scene {rig.scene.triangles} person triangles")
+          f"  render+detect {1e3 * (r + d):.2f} ms = {1 / (r + d):.1f} frames/s per core (wall clock);"
+          f" scene {rig.scene.triangles} person triangles\n"
+          f"  CPU time per frame: render {1e3 * cr:.2f} ms, detect {1e3 * cd:.2f} ms: render {1 / cr:.0f}"
+          f" frames/s, render+detect {1 / (cr + cd):.1f} frames/s per CPU-second"
+          f" (load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores)")
     rig.close()
 
 
@@ -235,6 +244,38 @@ def arm_visibility(stride: int) -> None:
     rig.close()
 
 
+def detector_options(frames: int) -> None:
+    """Detect time on uniform grid poses, and agreement with the default config near the face pose."""
+    single_core()
+    options = {"default": DetectorConfig(), "scale_factor 1.2": DetectorConfig(scale_factor=1.2),
+               "min_size 28": DetectorConfig(min_size=(28, 28)),
+               "scale 1.2 + min 28": DetectorConfig(scale_factor=1.2, min_size=(28, 28))}
+    for rig_name in ("arm", "ptz"):
+        rig = make_rig(rig_name, 1)
+        rng = np.random.default_rng(0)
+        poses = [rig.grid.pose(tuple(int(rng.integers(n)) for n in rig.grid.shape)) for _ in range(frames)]
+        centre = [round((rig.face_pose()[a.name] - a.start) / a.step) for a in rig.grid.axes]
+        near = [rig.grid.pose(tuple(int(np.clip(c + rng.integers(-2, 3), 0, a.count - 1))
+                                    for c, a in zip(centre, rig.grid.axes, strict=True))) for _ in range(40)]
+        uniform = [rig.render(q).rgb for q in poses]
+        close = [rig.render(q).rgb for q in near]
+
+        def outcome(d):
+            return None if d is None else is_success(d.ratio)
+
+        reference = [outcome(FaceDetector().detect(f)) for f in close]
+        for name, cfg in options.items():
+            det = FaceDetector(cfg)
+            t = time.process_time()
+            for f in uniform:
+                det.detect(f)
+            ms = 1e3 * (time.process_time() - t) / len(uniform)
+            agree = sum(outcome(det.detect(f)) == r for f, r in zip(close, reference, strict=True))
+            print(f"{rig_name} {name:20s} detect {ms:6.2f} ms CPU/frame; same outcome (none / detected / success)"
+                  f" as default on {agree}/{len(close)} poses near the face")
+        rig.close()
+
+
 def _ints(text: str) -> list[int]:
     out = []
     for part in text.split(","):
@@ -247,6 +288,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--coverage", action="store_true")
     ap.add_argument("--arm-visibility", action="store_true")
+    ap.add_argument("--detector-options", action="store_true")
     ap.add_argument("--rigs", default="arm,ptz")
     ap.add_argument("--persons", default="0-23", help="e.g. 0-23 or 0,5,9")
     ap.add_argument("--variants", default="0", help="e.g. 0,1")
@@ -262,6 +304,8 @@ def main() -> None:
         coverage(rigs, _ints(args.persons), _ints(args.variants), args.workers, args.fp_stride, arm_z)
     elif args.arm_visibility:
         arm_visibility(args.stride)
+    elif args.detector_options:
+        detector_options(args.frames)
     else:
         single_core()
         for rig in rigs:

@@ -1,12 +1,13 @@
 """The room around the person: a textured box (floor, walls, ceiling) painted behind pybullet's frame.
 
-Why not pybullet quads: TinyRenderer spends ~150-230 ns on every pixel a triangle covers (measured, see
-bench/sim.py), so a room filling the frame costs ~15 ms per 320x240 frame on its own, 3x the person.
-Each room face is a plane, so its image is its texture through a homography: OpenCV's warpPerspective
-paints it, inside the face's polygon (the rectangle clipped to the view frustum and projected). pybullet
-draws the person (and anything else) and leaves background pixels with segmentation id -1; those get the
-room. The camera model is pybullet's (vertical FOV, pixel centres), which tests/test_sim.py checks
-against a pybullet-rendered floor.
+Why not pybullet quads: TinyRenderer spends ~150-230 ns on every pixel a triangle covers (measured: a
+quad filling a 320x240 frame took 16-22 ms against 3 ms for an empty frame), so a room of quads would
+triple the cost of a frame. Painting it here takes ~2 ms at 320x240 (bench/sim.py). Each room face is a
+plane, so its image is its texture through a homography: OpenCV's warpPerspective paints it, inside the
+face's polygon (the rectangle clipped to the view frustum and projected). pybullet draws the person (and
+anything else) and leaves background pixels with segmentation id -1; those get the room. The camera model
+is pybullet's (vertical FOV, pixel centres), which tests/test_sim.py checks against a pybullet-rendered
+floor.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from dataclasses import asdict, dataclass
 import cv2
 import numpy as np
 
-TILE = 512  # atlas tile size (px) per room face
+TILE = 512  # texture size (px) of each room face
 
 FLOOR, CEILING, BACK, FRONT, LEFT, RIGHT = range(6)
 
@@ -29,7 +30,7 @@ class RoomConfig:
     half_width: float = 4.0  # side walls at y = +-half_width
     ceiling: float = 3.0
     floor_colour: tuple[float, float, float] = (0.60, 0.53, 0.44)
-    wall_colour: tuple[float, float, float] = (0.80, 0.78, 0.72)
+    wall_colours: tuple[tuple[float, float, float], ...] = ((0.80, 0.78, 0.72), (0.64, 0.72, 0.76))  # per variant
     ceiling_colour: tuple[float, float, float] = (0.92, 0.92, 0.90)
     floor_tile: float = 0.5  # m
 
@@ -39,7 +40,7 @@ class RoomConfig:
 
 def floor_texture(cfg: RoomConfig, seed: int) -> np.ndarray:
     """Tiles with per-tile brightness jitter and faint grout: depth cues without edges strong enough to keep
-    the Haar cascade busy (strong grout lines doubled detection time in a trial)."""
+    the Haar cascade busy (dark grout lines made it ~1.5-2x slower on floor views in a trial)."""
     rng = np.random.default_rng(seed)
     length = cfg.x_back - cfg.x_front
     tiles_u = max(1, round(length / cfg.floor_tile))
@@ -117,18 +118,19 @@ class Backdrop:
         self.frames = _face_frames(cfg)
         self.tiles = self._tiles(light_direction, light_colour, ambient, diffuse, variant)
         self.labels = np.empty((height, width), np.uint8)  # face id per pixel of the last paint
-        self._room = np.empty((height, width, 3), np.uint8)
         tan_x = (width / 2) / self.f * self.GUARD
         tan_y = (height / 2) / self.f * self.GUARD
         # Clip planes in camera coordinates (x right, y up, z forward): normal . p >= offset.
         self._planes = [((0.0, 0.0, 1.0), self.NEAR)] + [
             (tuple(float(x) for x in np.array(n) / np.linalg.norm(n)), 0.0)
             for n in ([1, 0, tan_x], [-1, 0, tan_x], [0, 1, tan_y], [0, -1, tan_y])]
-        self._corners = [np.array([o, o + a, o + a + b, o + b]) for o, a, b in self.frames]
+        self._plane_normals = np.array([n for n, _ in self._planes])
+        self._plane_offsets = np.array([o for _, o in self._planes])
+        self._corners = np.array([[o, o + a, o + a + b, o + b] for o, a, b in self.frames])  # (6, 4, 3)
 
     def _tiles(self, light_direction, light_colour, ambient, diffuse, variant) -> list[np.ndarray]:
         c = self.cfg
-        wall = c.wall_colour if variant == 0 else (0.64, 0.72, 0.76)
+        wall = c.wall_colours[variant]
         tiles = [floor_texture(c, 11), np.ones((TILE, TILE, 3), np.float32) * np.asarray(c.ceiling_colour),
                  wall_texture(wall, 23 + variant, c.ceiling), wall_texture(wall, 29, c.ceiling),
                  wall_texture(wall, 31, c.ceiling), wall_texture(wall, 37, c.ceiling)]
@@ -147,16 +149,25 @@ class Backdrop:
         """Write the room into rgb (H, W, 3) uint8 where background (H, W, bool) is set."""
         fw = np.asarray(forward, float)
         upv = np.asarray(up, float)
-        world_to_cam = np.stack([np.cross(fw, upv), upv, fw])  # rows: camera x (right), y (up), z (forward)
+        right = np.array([fw[1] * upv[2] - fw[2] * upv[1], fw[2] * upv[0] - fw[0] * upv[2],
+                          fw[0] * upv[1] - fw[1] * upv[0]])  # forward x up (np.cross is slow on 3-vectors)
+        world_to_cam = np.stack([right, upv, fw])  # rows: camera x (right), y (up), z (forward)
         eye = np.asarray(eye, float)
         K = np.array([[self.f, 0, self.width / 2 - 0.5], [0, -self.f, self.height / 2 - 0.5], [0, 0, 1]])
         labels = self.labels
         labels.fill(255)
         polys = []
-        for k, corners in enumerate(self._corners):
-            poly = [tuple(v) for v in (corners - eye) @ world_to_cam.T]
-            for normal, offset in self._planes:
-                poly = _clip(poly, normal, offset)
+        cam = (self._corners - eye) @ world_to_cam.T  # (6 faces, 4 corners, 3)
+        # Signed distance of every corner to every clip plane: skip faces wholly outside one plane, and
+        # clip only against planes that cut the face (a clipped face stays inside the others).
+        dist = cam @ self._plane_normals.T - self._plane_offsets  # (6, 4, 5)
+        inside = dist >= 0
+        for k in range(len(self.frames)):
+            if not inside[k].any(axis=0).all():
+                continue
+            poly = [tuple(v) for v in cam[k]]
+            for j in np.flatnonzero(~inside[k].all(axis=0)):
+                poly = _clip(poly, self._planes[j][0], self._planes[j][1])
                 if len(poly) < 3:
                     break
             if len(poly) < 3:

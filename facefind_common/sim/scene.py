@@ -284,19 +284,19 @@ class Scene:
             lightDirection=list(light.direction), lightColor=list(light.colour),
             lightAmbientCoeff=light.ambient, lightDiffuseCoeff=light.diffuse,
             lightSpecularCoeff=light.specular, physicsClientId=self.client)
-        rgb = np.asarray(rgba, np.uint8).reshape(c.height, c.width, 4)[:, :, :3].copy()
+        rgb = cv2.cvtColor(np.asarray(rgba, np.uint8).reshape(c.height, c.width, 4), cv2.COLOR_RGBA2RGB)
         seg = np.asarray(seg, np.int32).reshape(c.height, c.width)
         self.backdrop.paint(rgb, seg < 0, eye, forward, up)
         self.last_segmentation = seg
         return RenderedFrame(rgb, self.parts_mask(seg))
 
     def parts_mask(self, seg: np.ndarray) -> int:
-        counts = np.bincount(seg.ravel() + 1)  # index 0 = background (-1)
-        per_part = np.zeros(len(PARTS) + 1, np.int64)
-        n = min(len(counts), len(self._lut))
-        np.add.at(per_part, self._lut[:n] + 1, counts[:n])  # lut -1 (not a part) lands in per_part[0]
-        threshold = MIN_PART_FRACTION * seg.size
-        return int(sum(1 << i for i, c in enumerate(per_part[1:]) if c >= threshold))
+        lut = self._lut
+        counts = np.bincount(seg.ravel() + 1, minlength=len(lut))[:len(lut)]  # [0] = background (-1)
+        # lut -1 (a body that is no part) lands in bin 0, which is dropped.
+        per_part = np.bincount(lut + 1, weights=counts, minlength=len(PARTS) + 1)[1:]
+        bits = np.flatnonzero(per_part >= MIN_PART_FRACTION * seg.size)
+        return int(sum(1 << int(i) for i in bits))
 
     def __del__(self):
         with contextlib.suppress(Exception):  # at interpreter exit the pybullet module may be gone already
