@@ -89,8 +89,15 @@ def test_every_compose_command_runs_locally(tmp_path):
         small_ptz_capture = capture
         with bus.open_session("client", connect=[endpoint], connect_timeout_s=20) as session:
             members = bus.Membership(session, "ptz")
+            # The emulator's fixed ports become free ones, in its flags and in the bridge's URLs.
+            ports = {"--serial-port": free_port(), "--tcp-port": free_port(), "--udp-port": free_port(),
+                     "--http-port": free_port()}
             for name in EXPECTED_COMPONENT:
                 argv = local_argv(services[name]["command"], endpoint, tmp_path, small_ptz_capture)
+                if name == "camera-emulator":
+                    argv += [str(x) for kv in ports.items() for x in kv]
+                argv = [a.replace(":52381", f":{ports['--udp-port']}").replace(":8080/", f":{ports['--http-port']}/")
+                        for a in argv]
                 children.append(Child(name, argv, tmp_path / f"{name}.log"))
             want = {c for c in EXPECTED_COMPONENT.values() if c not in ("auto", None)}
             ok = members.wait_until(lambda live: want <= live and any(c.startswith("actor-") and c != "actor-sim"
