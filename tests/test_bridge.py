@@ -11,13 +11,10 @@ import base64
 import json
 import math
 import select
-import socket
 import subprocess
 import sys
 import threading
-import time
 import urllib.request
-from collections.abc import Callable
 from pathlib import Path
 
 import cv2
@@ -25,6 +22,7 @@ import msgpack
 import numpy as np
 import pytest
 import torch
+from netutil import free_port, wait_until
 
 from facefind_common import bus, wire
 from facefind_common.envs import make_replay_env, make_sim_env
@@ -52,17 +50,6 @@ MARGIN = 0.006  # success is compared where the ratio is farther than this from 
 FAST = DriverConfig(ack_timeout_s=0.5, udp_retry_s=0.1, udp_retries=3, completion_margin_s=1.0)
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_until(condition: Callable[[], bool], timeout: float, what: str) -> None:
-    deadline = time.monotonic() + timeout
-    while not condition():
-        assert time.monotonic() < deadline, f"timed out after {timeout} s waiting for {what}"
-        time.sleep(0.01)
 
 
 class SimCam:

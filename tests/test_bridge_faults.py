@@ -9,11 +9,11 @@ driver's deadlines and the frame timeouts below.
 
 from __future__ import annotations
 
-import socket
 import time
 
 import numpy as np
 import pytest
+from netutil import free_port
 
 from facefind_common import bus, wire
 from services.actor.actor import ActorConfig
@@ -31,11 +31,6 @@ ACTIONS = [6, 2, 5, 1]  # four one-step moves, none out of range: the episode is
 WORLD = WorldConfig(reconnect_tries=2, reconnect_backoff_s=0.05, max_steps=len(ACTIONS),
                     fresh=FreshConfig(freeze_frames=5, timeout_s=1.0))
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")
