@@ -233,13 +233,14 @@ class TrainResult:
 
 def train(env, cfg: DQNConfig, *, eval_fn: EvalFn | None = None, on_progress: ProgressFn | None = None,
           checkpoint_dir: str | Path | None = None, resume: bool = False,
-          device: str | torch.device = "cpu") -> TrainResult:
+          device: str | torch.device = "cpu", stop: Callable[[], bool] | None = None) -> TrainResult:
     """Train a DQN on a Gymnasium env that follows the facefind env contract.
 
     eval_fn(learner) -> dict is called every eval_every_updates updates and at the end; each result (with
     "updates" and "env_steps" added) goes to on_progress as stats["eval"] and into TrainResult.evals.
     With checkpoint_dir, a checkpoint is written every checkpoint_every_updates updates and at the end;
     resume=True continues from the one there (counters, weights, optimiser, RNG; the replay refills).
+    stop() -> True ends the run early, like reaching total_env_steps (final eval and checkpoint included).
     """
     from . import checkpoint as ckpt  # checkpoint imports nothing from here; this keeps the graph acyclic
 
@@ -287,7 +288,7 @@ def train(env, cfg: DQNConfig, *, eval_fn: EvalFn | None = None, on_progress: Pr
 
     obs, _ = env.reset(seed=int(rng.integers(2**31)))
     builder.start(obs)
-    while counters["env_steps"] < cfg.total_env_steps:
+    while counters["env_steps"] < cfg.total_env_steps and not (stop is not None and stop()):
         eps = linear_epsilon(counters["env_steps"], cfg)
         action = epsilon_greedy(learner, obs, eps, rng)
         next_obs, reward, terminated, truncated, info = env.step(action)

@@ -166,6 +166,7 @@ class FaceFindEnv(gym.Env):
             self._ratio = [[None if r != r else r for r in row] for row in world.ratio.tolist()]
             self._box = [[tuple(b) if b[0] >= 0 else None for b in scene] for scene in world.boxes.tolist()]
         self._n = self.grid.size
+        self._train_ids: np.ndarray | None = None
         self.scene = 0
         self.flat = 0
         self.t = 0
@@ -224,8 +225,8 @@ class FaceFindEnv(gym.Env):
 
     # -- internals ------------------------------------------------------------------------------------------
     def _train_starts(self):
-        ids = getattr(self, "_train_ids", None)
-        if ids is None:
+        ids = self._train_ids
+        if ids is None:  # computed on first use: a live env has none
             ids = self._train_ids = self.world.start_ids("train")
             if len(ids) == 0:
                 raise ds.DatasetError("the dataset has no valid start pose (visible, not centred, reachable)")

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import signal
+import threading
 import time
 from pathlib import Path
 
@@ -147,16 +149,18 @@ def run(args) -> int:
                             f"gap {last_eval['gap'] or float('nan'):.2f} @{last_eval['updates']}")
         bar.set_postfix(post, refresh=True)
         if args.until_success is not None and last_eval.get("success_rate", 0) >= args.until_success:
-            raise _ReachedLevel
+            stop.set()
 
     eval_fn = make_eval_fn(eval_env, log=lambda row: log({**row, "wall_s": time.perf_counter() - t0}),
                            record=lambda msg: recording.write(eval_topic, msg.encode()))
+    # Reaching the level, Ctrl-C or SIGTERM end the loop the same way: final eval, checkpoint, closed files.
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
     try:
         result = train(env, cfg, eval_fn=eval_fn, on_progress=on_progress, checkpoint_dir=run_dir / "checkpoint",
-                       resume=bool(args.resume))
+                       resume=bool(args.resume), stop=stop.is_set)
         final = result.evals[-1] if result.evals else {}
-    except _ReachedLevel:
-        final = last_eval
     finally:
         bar.close()
         log.close()
@@ -168,10 +172,6 @@ def run(args) -> int:
               f"avg steps {final['avg_steps']:.2f}, avg reward {final['avg_reward']:.3f}, "
               f"oracle {final['oracle_steps']}, gap {final['gap']}")
     return 0
-
-
-class _ReachedLevel(Exception):
-    pass
 
 
 def summarize_metrics(path: Path) -> list[dict]:

@@ -226,3 +226,12 @@ def test_progress_stats_are_finite_once_learning():
     train(env, DQNConfig(**{**FAST, "total_env_steps": 80, "learning_starts": 30}), on_progress=seen.append)
     last = seen[-1]
     assert math.isfinite(last["loss"]) and math.isfinite(last["mean_q"]) and last["replay_size"] > 0
+
+
+def test_stop_ends_the_run_early_with_a_final_eval_and_checkpoint(tmp_path):
+    env = gym.make(testenv.ENV_ID)
+    seen = []
+    result = train(env, DQNConfig(**FAST), eval_fn=lambda learner: {"success": 0.0},
+                   on_progress=seen.append, checkpoint_dir=tmp_path, stop=lambda: len(seen) >= 3)
+    assert result.stats["env_steps"] == 3 * FAST["progress_every_steps"] < FAST["total_env_steps"]
+    assert result.evals and (tmp_path / "checkpoint.safetensors").exists()

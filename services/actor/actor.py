@@ -219,6 +219,7 @@ class Actor:
             self.poll_weights()
             now = time.monotonic()
             if now - last_stats >= cfg.stats_every_s:  # also while throttled: the status table shows why
+                self.handle_control()
                 rate = (self.env_steps - steps_at_stats) / (now - last_stats)
                 self.pub_stats.put(wire.Stats(component=cfg.actor_id, values=self.stats(rate)).encode())
                 last_stats, steps_at_stats = now, self.env_steps
@@ -254,7 +255,6 @@ class Actor:
                 builder.start(obs)
                 start_pose = info.get("pose", ())
                 poses, first_step, t_in_episode, ep_return = [start_pose], 0, 0, 0.0
-                self.handle_control()
 
     def close(self) -> None:
         if self._fetch is not None:
