@@ -60,6 +60,8 @@ class ReplayWorld:
         self.ratio = data.ratio[keep]
         self.boxes = data.boxes[keep]
         self.parts = data.parts[keep]
+        cam = data.meta.get("camera", {})
+        self.frame_size = (cam.get("width"), cam.get("height"))  # pixels the boxes are in; None if not recorded
         with np.errstate(invalid="ignore"):
             self.success = self.ratio <= tau
         self.dist = np.stack([oracle.distances(self.table, self.success[s]) for s in range(len(keep))])
@@ -98,6 +100,7 @@ class LiveWorld:
         self._cache: dict[tuple[int, int], tuple] = {}
         self._cache_size = cache_size
         self.renders = 0
+        self.frame_size: tuple[int | None, int | None] = (None, None)  # known after the first render
         self.dist = None  # unknown without rendering the whole grid
 
     @property
@@ -119,6 +122,7 @@ class LiveWorld:
             return hit
         frame = self.rig(scene).render(self.grid.pose(self.grid.unflat(flat)))
         self.renders += 1
+        self.frame_size = (frame.rgb.shape[1], frame.rgb.shape[0])
         det = self.detector.detect(frame.rgb)
         out = (to_state(frame.rgb), None if det is None else det.ratio, int(frame.parts),
                None if det is None else det.box)
@@ -258,8 +262,16 @@ class FaceFindEnv(gym.Env):
         else:
             _, ratio, parts, box = self.world.observe(s, f)
             success = ratio is not None and ratio <= self.tau
-        return {"pose": self._poses[f], "scene": s, "parts": parts, "face_box": box, "ratio": ratio,
-                "success": success, "out_of_range": out_of_range, "start_id": s * self._n + f}
+        return {"pose": self._poses[f], "scene": s, "parts": parts, "face_box": box, "face": self._normalised(box),
+                "ratio": ratio, "success": success, "out_of_range": out_of_range, "start_id": s * self._n + f}
+
+    def _normalised(self, box) -> tuple[float, float, float, float] | None:
+        """The face box as fractions of the frame (x, y, w, h), as Transitions carry it for Fig 8."""
+        w, h = self.world.frame_size
+        if box is None or not w or not h:
+            return None
+        x, y, bw, bh = box
+        return tuple(min(max(float(v), 0.0), 1.0) for v in (x / w, y / h, bw / w, bh / h))
 
 
 def make_replay_env(dataset: str | Path | ds.CaptureData, rig: str | None = None, scenes: list[int] | None = None,

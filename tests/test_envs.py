@@ -179,3 +179,20 @@ def test_capture_reuses_a_file_with_the_same_parameters_and_refuses_others(tmp_p
     assert parse_persons("0-2,5,1") == (0, 1, 2, 5)
     with pytest.raises(ValueError):
         parse_persons(",")
+
+
+def test_info_face_is_the_box_as_fractions_of_the_recorded_frame(tmp_path):
+    """Actors send info["face"] as Transitions.faces (Fig 8 boxes): pixels over the capture's frame size."""
+    g = small_ptz_grid()
+    path = make_capture(tmp_path / "ptz.mcap", g, centred_at((1, 1), scale=1.0),
+                        meta_extra={"camera": {"width": 80, "height": 40}})
+    env = make_replay_env(path)
+    _, info = env.reset(options={"start": g.flat((1, 1))})
+    assert info["face_box"] == (10, 10, 30, 30)
+    assert info["face"] == pytest.approx((10 / 80, 10 / 40, 30 / 80, 30 / 40))
+    _, info = env.reset(options={"start": g.flat((8, 8))})  # out of the face's view
+    assert info["face_box"] is None and info["face"] is None
+    # a capture without a frame size (older or hand-made files) reports no normalised box rather than a wrong one
+    _, info = make_replay_env(make_capture(tmp_path / "bare.mcap", g, centred_at((4, 4), scale=1.0))).reset(
+        options={"start": g.flat((4, 4))})
+    assert info["face_box"] == (10, 10, 30, 30) and info["face"] is None

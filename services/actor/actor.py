@@ -170,13 +170,16 @@ class Actor:
                 self.dropped_segments += 1
             self.buffer.append(payload)
 
-    def segment_message(self, seg, episode: int, first_step: int, poses) -> bytes:
+    def segment_message(self, seg, episode: int, first_step: int, poses, faces=None) -> bytes:
+        """`faces`: the env's normalised face box (or None) per frame, sent when the env reports them."""
+        if faces is not None:
+            faces = np.asarray([f if f is not None else (np.nan,) * 4 for f in faces], np.float32)
         return wire.Transitions(
             rig=self.cfg.rig, actor=self.cfg.actor_id, run=self.policy.run, episode=episode, first_step=first_step,
             frames=seg.frames.reshape(len(seg.frames), 84, 84), actions=seg.actions.astype(np.uint8),
             rewards=seg.rewards,
             terminated=seg.terminated, truncated=seg.truncated, weights_version=seg.weights_version,
-            poses=np.asarray(poses, np.float32) if len(poses[0]) else None, real=False,
+            poses=np.asarray(poses, np.float32) if len(poses[0]) else None, faces=faces, real=False,
         ).encode()
 
     def stats(self, rate: float) -> dict:
@@ -213,6 +216,8 @@ class Actor:
         obs, info = self.env.reset(seed=int(self.rng.integers(2**31)))
         builder.start(obs)
         poses, first_step, t_in_episode, ep_return = [info.get("pose", ())], 0, 0, 0.0
+        has_faces = "face" in info  # the rig envs report boxes; the corridor test env does not
+        faces = [info.get("face")]
         start_pose = info.get("pose", ())
         last_stats, steps_at_stats = time.monotonic(), 0
         while not self.stop.is_set():
@@ -239,10 +244,12 @@ class Actor:
             t_in_episode += 1
             ep_return += float(reward)
             poses.append(info.get("pose", ()))
+            faces.append(info.get("face"))
             seg = builder.step(action, reward, obs, terminated, truncated, weights_version=self.policy.version)
             if seg is not None:
-                self.ship(self.segment_message(seg, self.episodes, first_step, poses))
-                first_step, poses = t_in_episode, poses[-1:]
+                self.ship(self.segment_message(seg, self.episodes, first_step, poses,
+                                               faces if has_faces else None))
+                first_step, poses, faces = t_in_episode, poses[-1:], faces[-1:]
             if terminated or truncated:
                 self.pub_episodes.put(wire.EpisodeStats(
                     rig=cfg.rig, actor=cfg.actor_id, episode=self.episodes, steps=t_in_episode,
@@ -255,6 +262,7 @@ class Actor:
                 builder.start(obs)
                 start_pose = info.get("pose", ())
                 poses, first_step, t_in_episode, ep_return = [start_pose], 0, 0, 0.0
+                faces = [info.get("face")]
 
     def close(self) -> None:
         if self._fetch is not None:
