@@ -11,7 +11,7 @@ held-out starts (100 greedy episodes, the paper's protocol). Printed: a table an
 up / train (< 1: the distributed system gets there sooner).
 
 What still differs, by design of the two systems: up's actors use Ape-X per-actor epsilons (0.4, 0.4^8 for 2
-actors) and the learner enforces the replay ratio (8 = batch 32 / update every 4, train's own ratio); up's
+actors) and the learner enforces the replay ratio (32 = batch 32 / one update per env step, train's own); up's
 evaluator runs beside training (its first round is on the initial weights), train's pauses it.
 
 --budget S caps each run: up gets --time-budget S, train is interrupted (SIGINT) after S seconds. A run that

@@ -45,11 +45,19 @@ def _oracle(args) -> int:
 def _up(args) -> int:
     from .up import UpConfig, run
 
+    if args.epsilon not in ("apex", "linear"):
+        try:
+            if not 0.0 <= float(args.epsilon) <= 1.0:
+                raise ValueError
+        except ValueError:
+            print(f"facefind up: --epsilon must be apex, linear or a number in [0, 1], got {args.epsilon!r}",
+                  file=sys.stderr)
+            return 2
     cfg = UpConfig(rig=args.rig, actors=args.actors, env=args.env or ("mixed" if args.rig == "ptz" else "replay"),
                    persons=args.persons, eval_persons=args.eval_persons, port=args.port, run_dir=args.run_dir,
                    until_success=args.until_success, time_budget=args.time_budget, record=not args.no_record,
                    bridge=not args.no_bridge, learner_args=[x for s in (args.set or []) for x in ("--set", s)],
-                   dataset=args.dataset, eval_every=args.eval_every)
+                   dataset=args.dataset, eval_every=args.eval_every, epsilon=args.epsilon)
     return run(cfg)
 
 
@@ -114,6 +122,9 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("--set", action="append", metavar="KEY=VALUE", help="learner DQNConfig override")
     u.add_argument("--dataset", type=Path, default=None, help="capture for replay actors and the evaluator")
     u.add_argument("--eval-every", type=int, default=5000, help="evaluator: every this many updates")
+    u.add_argument("--epsilon", default="apex",
+                   help="actors' exploration: apex (per-actor eps_i = 0.4^(1+7i/(N-1))), linear (facefind train's "
+                        "schedule, over learner updates) or a fixed number")
     u.set_defaults(func=_up)
 
     for name in SERVICES:

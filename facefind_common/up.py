@@ -37,6 +37,7 @@ class UpConfig:
     learner_args: list[str] = field(default_factory=list)
     eval_every: int = 5000
     dataset: Path | None = None  # a capture to use instead of rendering the default one
+    epsilon: str = "apex"  # actors: apex (per-actor Ape-X epsilons) | linear (train's schedule) | a number
 
 
 def _actor_envs(cfg: UpConfig) -> list[str]:
@@ -59,7 +60,8 @@ def commands(cfg: UpConfig, run_dir: Path, dataset: Path | None = None) -> dict[
     for i, env in enumerate(_actor_envs(cfg)):
         out[f"actor-{i}"] = service_argv("services.actor", *rig, *c, "--env", env, "--persons", cfg.persons,
                                          *(data if env == "replay" else []),
-                                         "--index", str(i), "--n-actors", str(cfg.actors))
+                                         "--index", str(i), "--n-actors", str(cfg.actors),
+                                         *(["--epsilon", cfg.epsilon] if cfg.epsilon != "apex" else []))
     out["evaluator"] = service_argv("services.actor", *rig, *c, "--evaluate", "--persons", cfg.persons, *data,
                                     "--eval-every", str(cfg.eval_every),
                                     *(["--eval-persons", cfg.eval_persons] if cfg.eval_persons else []))

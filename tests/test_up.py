@@ -28,3 +28,19 @@ def test_up_runs_every_service_and_stops_by_itself(tmp_path, small_ptz_capture):
     assert list((run_dir / "recording").glob("*.mcap"))
     left = subprocess.run(["pgrep", "-af", str(run_dir)], capture_output=True, text=True).stdout.strip()
     assert not left, left
+
+
+def test_up_passes_the_exploration_choice_to_actors_only(tmp_path):
+    """`facefind up --epsilon linear` runs train's schedule in every actor; the evaluator stays greedy."""
+    from facefind_common.up import UpConfig, commands
+
+    default = commands(UpConfig(rig="arm", env="replay"), tmp_path)
+    assert all("--epsilon" not in argv for argv in default.values())  # apex: the actor's own default
+    linear = commands(UpConfig(rig="arm", env="replay", epsilon="linear"), tmp_path)
+    actors = [argv for name, argv in linear.items() if name.startswith("actor-")]
+    assert len(actors) == 2
+    assert all(argv[argv.index("--epsilon") + 1] == "linear" for argv in actors)
+    assert "--epsilon" not in linear["evaluator"]
+    bad = subprocess.run([sys.executable, "-m", "facefind_common.cli", "up", "--epsilon", "1.5"],
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "--epsilon must be" in bad.stderr

@@ -42,7 +42,9 @@ class ActorConfig:
     index: int = 0  # this actor's index among n_actors (Ape-X epsilon)
     n_actors: int = 1
     epsilon: str = "apex"  # apex | linear | a fixed float
-    eps_decay_updates: int = 12_500  # linear: decay over the learner's first updates (weights versions)
+    # linear: decay over the learner's first updates (weights versions); 10k = facefind train's 12k env steps
+    # less the 2k collected before the first update
+    eps_decay_updates: int = 10_000
     segment_len: int = 20  # publish every k steps at most; episodes are <= 20 steps, so one per episode
     buffer_segments: int = 2_000  # bounded buffer while the learner is away (drop oldest)
     stats_every_s: float = 2.0
