@@ -557,7 +557,7 @@ class LoggedMessage(NamedTuple):
     data: bytes
 
 
-class _Scan:
+class Scan:
     """Front-to-back walk over an MCAP file that stops at the first incomplete or corrupt record.
 
     Iterating yields (schema, channel, message) of every recoverable message in file order; afterwards
@@ -624,7 +624,7 @@ def iter_messages(
 ) -> Iterator[LoggedMessage]:
     """Messages of a (possibly truncated) file in file order, log_time in [start_ns, end_ns)."""
     wanted = None if topics is None else set([topics] if isinstance(topics, str) else topics)
-    for schema, channel, m in _Scan(path):
+    for schema, channel, m in Scan(path):
         if wanted is not None and channel.topic not in wanted:
             continue
         if (start_ns is not None and m.log_time < start_ns) or (end_ns is not None and m.log_time >= end_ns):
@@ -642,7 +642,7 @@ def iter_messages(
 
 def summarize(path: str | os.PathLike[str]) -> dict[str, Any]:
     """Channels, counts, rates, time span and recorder drops of a (possibly truncated) file."""
-    scan = _Scan(path)
+    scan = Scan(path)
     per_channel: dict[int, dict[str, Any]] = {}
     last_drops_record: bytes | None = None
     for schema, channel, m in scan:
@@ -706,7 +706,7 @@ def recover(src: str | os.PathLike[str], dst: str | os.PathLike[str]) -> int:
     """Write a clean, finished copy of the recoverable part of `src` to `dst`; returns its message count."""
     if Path(src).resolve() == Path(dst).resolve():
         raise ValueError("recover() needs a destination other than the source")
-    scan = _Scan(src)
+    scan = Scan(src)
     n = 0
     with open(dst, "wb") as out:
         writer = Writer(out, compression=CompressionType.ZSTD)

@@ -165,7 +165,7 @@ def read_file(path: Path, cfg: ReportConfig = ReportConfig()) -> FileRead:
     """One front-to-back pass over a (possibly truncated) file."""
     out = FileRead(Path(path), segments=deque(maxlen=cfg.window_segments))
     # mcaplog's scanner, not iter_messages: it also says whether the footer was reached and why not.
-    scan = mcaplog._Scan(path)
+    scan = mcaplog.Scan(path)
     try:
         for _schema, channel, m in scan:
             out.messages += 1
