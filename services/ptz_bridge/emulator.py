@@ -1066,7 +1066,8 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, frame_fn=None) -> int:
+    """`frame_fn(pan_rad, tilt_rad) -> RGB` replaces the built-in --scene (simcam passes the pybullet scene)."""
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:
@@ -1079,7 +1080,7 @@ def main(argv: list[str] | None = None) -> int:
         tcp_port=args.tcp_port, udp_port=args.udp_port, http_port=args.http_port, baud=args.baud,
         time_scale=args.time_scale, width=width, height=height, fps=args.fps, jpeg_quality=args.jpeg_quality,
         scene=args.scene)
-    emulator = CameraEmulator(cfg)
+    emulator = CameraEmulator(cfg, frame_fn=frame_fn)
     for fault, count, params in (("drop", args.drop_replies, {}),
                                  ("delay", args.delay_replies, {"seconds": args.delay_s}),
                                  ("corrupt", args.corrupt_replies, {}), ("close", args.close_connections, {}),

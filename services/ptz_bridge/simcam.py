@@ -22,7 +22,6 @@ person 0 at 390x240: noise 1 + JPEG changes no success decision (ratio <= tau) a
 from __future__ import annotations
 
 import argparse
-import functools
 import sys
 from collections import OrderedDict
 
@@ -129,13 +128,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"bad --persons or --size: {e}", file=sys.stderr)
         return 2
     frames = SimFrames(person, args.variant, *size, noise=args.noise, seed=args.noise_seed)
-    # emulator.main builds CameraEmulator(config); hand it our frame source for the duration of the call.
-    original = emulator.CameraEmulator
-    emulator.CameraEmulator = functools.partial(original, frame_fn=frames)
     try:
-        return emulator.main([*rest, "--size", f"{frames.width}x{frames.height}"])
+        return emulator.main([*rest, "--size", f"{frames.width}x{frames.height}"], frame_fn=frames)
     finally:
-        emulator.CameraEmulator = original
         frames.close()
 
 
