@@ -164,6 +164,20 @@ def parse_persons(text: str) -> tuple[int, ...]:
     return tuple(dict.fromkeys(out))
 
 
+def format_persons(persons) -> str:
+    """(0, 1, 2, 3, 4, 7) -> '0-4,7' (parse_persons' inverse up to order)."""
+    ids = sorted(set(int(p) for p in persons))
+    runs: list[str] = []
+    i = 0
+    while i < len(ids):
+        j = i
+        while j + 1 < len(ids) and ids[j + 1] == ids[j] + 1:
+            j += 1
+        runs.append(str(ids[i]) if i == j else f"{ids[i]}-{ids[j]}")
+        i = j + 1
+    return ",".join(runs)
+
+
 def coverage_table(data: dataset.CaptureData) -> str:
     rows = data.coverage()
     lines = ["| person | variant | visible | detected | success |", "|---|---|---|---|---|"]

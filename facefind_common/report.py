@@ -242,17 +242,29 @@ class RunData:
     episodes: list[Episode]
     segments: list[tuple[int, wire.Transitions]]
     notes: list[str] = field(default_factory=list)  # what the data did not allow
+    persons: dict[str, tuple[str, bool]] = field(default_factory=dict)  # stream -> (persons, held out)
 
     def wall_s(self, t: int) -> float:
         return (t - (self.t0 or t)) / 1e9
 
     @property
     def primary(self) -> str | None:
-        """The main evaluation stream: the longest one that is not held-out."""
+        """The main evaluation stream: the longest one that is not on held-out persons."""
         if not self.streams:
             return None
-        names = sorted(self.streams, key=lambda s: ("heldout" in s or "held-out" in s, -len(self.streams[s]), s))
+        names = sorted(self.streams, key=lambda s: (self.is_held_out(s), -len(self.streams[s]), s))
         return names[0]
+
+    def is_held_out(self, stream: str) -> bool:
+        if stream in self.persons:
+            return self.persons[stream][1]
+        return "heldout" in stream or "held-out" in stream  # recordings from before EvalResult.held_out
+
+    def label(self, stream: str) -> str:
+        if stream not in self.persons:
+            return stream
+        persons, held = self.persons[stream]
+        return f"{stream} ({'held-out ' if held else ''}persons {persons})"
 
 
 def merge(files: list[FileRead], cfg: ReportConfig = ReportConfig()) -> RunData:
@@ -269,6 +281,8 @@ def merge(files: list[FileRead], cfg: ReportConfig = ReportConfig()) -> RunData:
         actors={k: sorted(v, key=lambda r: r[0]) for k, v in sorted(actors.items())},
         streams=eval_streams([e for f in files for e in f.evals], [s for f in files for s in f.evaluator_stats]),
         episodes=[e for f in files for e in f.episodes], segments=segments,
+        persons={e.evaluator: (e.persons, bool(e.held_out)) for f in files for _, _, e in f.evals
+                 if e.evaluator and e.persons},
     )
     if len(rigs) > 1:
         data.notes.append(f"messages of several rigs ({dict(rigs)}) are mixed here; the figures are labelled for "
@@ -309,6 +323,21 @@ def eval_streams(evals: list[tuple[int, str, wire.EvalResult]],
     evaluators = sorted(streams)
     for t, key_label, e in evals:
         candidates = points.get((e.iteration, e.success_rate, e.avg_steps, e.avg_reward))
+        if e.evaluator:  # it names its stream: match only that evaluator's Stats
+            mine = [c for c in candidates or () if c[0] == e.evaluator]
+            if mine:
+                candidates.remove(mine[0])
+                name, i = mine[0]
+                old = streams[name][i]
+                streams[name][i] = old._replace(t=min(old.t, t), n_episodes=e.n_episodes,
+                                                q_values=None if e.q_values is None else
+                                                np.asarray(e.q_values, np.float32))
+                continue
+            streams.setdefault(e.evaluator, []).append(EvalPoint(
+                t, e.evaluator, e.iteration, e.success_rate, e.avg_steps, e.avg_reward,
+                _oracle(e.avg_steps, _nan(e.optimality_gap)), _nan(e.optimality_gap), e.n_episodes,
+                None if e.q_values is None else np.asarray(e.q_values, np.float32)))
+            continue
         q = None if e.q_values is None else np.asarray(e.q_values, np.float32)
         if candidates:
             name, i = candidates.pop(0)
@@ -684,9 +713,24 @@ def results_table(data: RunData, cfg: ReportConfig) -> list[str]:
              ROW_ITERS_TO: "not stated", ROW_TIME_TO: "not stated", ROW_EVALS: f"one per {PAPER_EVAL_EVERY} iterations"}
     for label in paper:
         rows.append((label.replace("0.9", level), paper[label], [cols[n][label] for n in names]))
-    out = ["| metric | paper | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(names)]
+    out = ["| metric | paper | " + " | ".join(data.label(n) for n in names) + " |",
+           "|---|---|" + "---|" * len(names)]
     out += [f"| {label} | {p} | " + " | ".join(vals) + " |" for label, p, vals in rows]
     return out
+
+
+def held_out_lines(data: RunData) -> list[str]:
+    """The held-out-person result: what an evaluator on persons never trained on saw."""
+    out = []
+    for name in (n for n in data.streams if data.is_held_out(n)):
+        pts = data.streams[name]
+        final, best = pts[-1], max(pts, key=lambda p: p.success_rate)
+        who = f"persons {data.persons[name][0]}" if name in data.persons else "its persons"
+        out.append(f"- **Held-out persons** (`{name}`, {who}, none of them trained on): at iteration "
+                   f"{final.iteration} success {_f(final.success_rate)}, average steps {_f(final.avg_steps)}, "
+                   f"average reward {_f(final.avg_reward)}, oracle {_f(final.oracle_steps)}, gap {_f(final.gap)}; "
+                   f"best success {_f(best.success_rate)} at iteration {best.iteration}.")
+    return ["", *out] if out else []
 
 
 def _last(rows: list[tuple[int, dict[str, float]]], key: str) -> float | None:
@@ -802,6 +846,7 @@ def write_report(data: RunData, out_dir: Path, cfg: ReportConfig = ReportConfig(
                      "the paper's section 4.1. Oracle mean steps = BFS optimum on the same starts "
                      "(avg steps / optimality gap when only the gap is known).")
         lines += ["", *results_table(data, cfg)]
+        lines += held_out_lines(data)
     else:
         lines.append("No evaluations in the recording.")
     table = training_table(data)

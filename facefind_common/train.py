@@ -46,9 +46,11 @@ def parse_overrides(pairs: list[str]) -> dict:
     return out
 
 
-def make_eval_fn(eval_env, episodes: int = 100, seed: int = 1234, log=None, record=None):
+def make_eval_fn(eval_env, episodes: int = 100, seed: int = 1234, log=None, record=None,
+                 persons: str | None = None, held_out: bool = False):
     """The paper's protocol plus the Fig 7 probe Q-values, on a fixed set of held-out starts.
-    `record(EvalResult)` gets the same message the distributed evaluator publishes."""
+    `record(EvalResult)` gets the same message the distributed evaluator publishes; `persons` (as --persons
+    writes them) and `held_out` (none of them trained on) label it for the report."""
     probes = probe_start_ids(eval_env)
     probe_obs = probe_states(eval_env, probes)
 
@@ -62,7 +64,8 @@ def make_eval_fn(eval_env, episodes: int = 100, seed: int = 1234, log=None, reco
             record(wire.EvalResult(iteration=res.iteration, avg_steps=res.avg_steps, avg_reward=res.avg_reward,
                                    success_rate=res.success_rate, n_episodes=res.episodes,
                                    optimality_gap=res.gap if res.gap is not None else float("nan"),
-                                   q_values=q.astype("float32")))
+                                   q_values=q.astype("float32"), evaluator="train", persons=persons,
+                                   held_out=held_out))
         return out
 
     return eval_fn
@@ -90,7 +93,7 @@ class MetricsLog:
 def run(args) -> int:
     from tqdm import tqdm
 
-    from .capture import parse_persons
+    from .capture import format_persons, parse_persons
     from .dqn import train
     from .envs import make_replay_env, make_sim_env
 
@@ -152,7 +155,9 @@ def run(args) -> int:
             stop.set()
 
     eval_fn = make_eval_fn(eval_env, log=lambda row: log({**row, "wall_s": time.perf_counter() - t0}),
-                           record=lambda msg: recording.write(eval_topic, msg.encode()))
+                           record=lambda msg: recording.write(eval_topic, msg.encode()),
+                           persons=format_persons(eval_persons or persons),
+                           held_out=bool(eval_persons) and not set(eval_persons) & set(persons))
     # Reaching the level, Ctrl-C or SIGTERM end the loop the same way: final eval, checkpoint, closed files.
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):

@@ -703,6 +703,9 @@ class EvalResult(Message):
         "optimality_gap": _Float(-1e9, 1e9),
         "n_episodes": _Int(0, MAX_EPISODE_STEPS),
         "q_values": _Array(("float32",), ((1, MAX_PROBE_STATES), (1, MAX_ACTIONS)), optional=True),
+        "evaluator": _Str(64, ID_PATTERN, optional=True),  # component id: one stream per evaluator
+        "persons": _Str(64, r"^[0-9][0-9,\-]*$", optional=True),  # evaluated on, as --persons writes them
+        "held_out": _Bool(optional=True),  # True: none of `persons` was trained on
     }
 
     iteration: int
@@ -712,6 +715,9 @@ class EvalResult(Message):
     optimality_gap: float
     n_episodes: int
     q_values: np.ndarray | None = None
+    evaluator: str | None = None
+    persons: str | None = None
+    held_out: bool | None = None
 
 
 @dataclass(kw_only=True, eq=False)

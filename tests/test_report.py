@@ -406,3 +406,54 @@ def test_cli_parser(tmp_path, capsys):
     args = parser.parse_args(["report", str(tmp_path / "nope")])
     assert args.func(args) == 2
     assert "error" in capsys.readouterr().err
+
+
+def test_held_out_person_result_is_labelled_and_reported(tmp_path):
+    """EvalResults that name their evaluator and persons make one stream each; the held-out one is reported
+    as the held-out-person result with its own numbers, and the main stream stays the training persons'."""
+    rng = np.random.default_rng(1)
+    with McapLogWriter(tmp_path / "recording", wire.SCHEMAS) as w:
+        for i, (seen, unseen) in enumerate(((0.5, 0.3), (0.92, 0.81), (0.97, 0.88)), 1):
+            t = BASE_NS + i * 60 * SECOND
+            for j, (name, persons, held, s) in enumerate((("evaluator", "0-9", False, seen),
+                                                           ("evaluator-heldout", "10-14", True, unseen))):
+                steps = 9 - 5 * s
+                w.write("facefind/ptz/eval", wire.EvalResult(
+                    iteration=5000 * i, avg_steps=steps, avg_reward=1.2 * s - 0.3, success_rate=s,
+                    optimality_gap=steps / 3.5, n_episodes=100, q_values=probe_q(5000 * i, 26, rng),
+                    evaluator=name, persons=persons, held_out=held).encode(), recv_ns=t + j)
+    data, _ = report.report(tmp_path, cfg=CFG)
+    assert sorted(data.streams) == ["evaluator", "evaluator-heldout"]
+    assert data.primary == "evaluator" and data.is_held_out("evaluator-heldout")
+    md = (tmp_path / report.REPORT).read_text()
+    cols = parse_results(md)
+    assert set(cols) == {"evaluator (persons 0-9)", "evaluator-heldout (held-out persons 10-14)"}
+    assert number(cols["evaluator-heldout (held-out persons 10-14)"][report.ROW_SUCCESS]) == pytest.approx(0.88)
+    line = next(ln for ln in md.splitlines() if ln.startswith("- **Held-out persons**"))
+    assert "persons 10-14" in line and "iteration 15000 success 0.880" in line
+    assert f"gap {(9 - 5 * 0.88) / 3.5:.3f}" in line
+
+
+def test_train_with_held_out_persons_reports_them(tmp_path):
+    """`facefind train --persons A --eval-persons B` labels its evaluations; `facefind report` shows the
+    held-out-person result."""
+    import subprocess
+    import sys
+
+    from synthetic import centred_at, make_capture, small_ptz_grid
+
+    capture = make_capture(tmp_path / "two.mcap", small_ptz_grid(), centred_at((4, 4), scale=1.0),
+                           scenes=[{"person": 3, "variant": 0}, {"person": 7, "variant": 0}])
+    run = tmp_path / "run"
+    sets = ["learning_starts=64", "total_env_steps=200", "eval_every_updates=100", "replay_size=1000"]
+    proc = subprocess.run([sys.executable, "-m", "facefind_common.cli", "train", "--rig", "ptz", "--dataset",
+                           str(capture), "--persons", "3", "--eval-persons", "7", "--run-dir", str(run),
+                           *[x for s in sets for x in ("--set", s)]], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    evals = [m for _, _, m in raw_messages(sorted(run.glob("recording*.mcap")))
+             if isinstance(m, wire.EvalResult)]
+    assert evals and all((e.evaluator, e.persons, e.held_out) == ("train", "7", True) for e in evals)
+    report.report(run, cfg=CFG)
+    md = (run / report.REPORT).read_text()
+    assert "train (held-out persons 7)" in md
+    assert any(ln.startswith("- **Held-out persons** (`train`, persons 7") for ln in md.splitlines())

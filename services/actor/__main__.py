@@ -3,6 +3,7 @@
 import sys
 
 from facefind_common import bus
+from facefind_common.capture import format_persons, parse_persons
 
 from .actor import Actor, build_env, install_stop_handlers, parse_args
 from .evaluator import Evaluator
@@ -14,8 +15,11 @@ def main(argv=None) -> int:
         if args.evaluate:
             env = build_env(cfg.rig, "corridor" if cfg.env == "corridor" else "replay", cfg.dataset,
                             args.eval_persons or cfg.persons)
+            persons = parse_persons(args.eval_persons or cfg.persons)
             service = Evaluator(session, cfg.rig, env, eval_every=args.eval_every, episodes=args.episodes,
-                                component=cfg.actor_id)
+                                component=cfg.actor_id, persons=format_persons(persons),
+                                held_out=args.eval_persons is not None
+                                and not set(persons) & set(parse_persons(cfg.persons)))
         else:
             service = Actor(cfg, session)
         install_stop_handlers(service.stop)

@@ -304,6 +304,14 @@ def parse_args(argv=None) -> tuple[ActorConfig, argparse.Namespace]:
                 raise ValueError
         except ValueError:
             p.error(f"--epsilon must be apex, linear or a number in [0, 1], got {a.epsilon!r}")
+    from facefind_common.capture import parse_persons
+
+    for flag, text in (("--persons", a.persons), ("--eval-persons", a.eval_persons)):
+        try:
+            if text is not None:
+                parse_persons(text)
+        except ValueError as e:
+            p.error(f"{flag} {text!r}: {e} (write ids like 0-9,12)")
     if not 0 <= a.index < max(a.n_actors, 1):
         p.error(f"--index {a.index} must lie in 0..{a.n_actors - 1}")
     if a.actor_id == "auto":

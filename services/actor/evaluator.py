@@ -20,7 +20,8 @@ from .actor import Policy
 
 class Evaluator:
     def __init__(self, session, rig: str, env, *, eval_every: int = 5000, episodes: int = 100,
-                 component: str = "evaluator", seed: int = 1234):
+                 component: str = "evaluator", seed: int = 1234, persons: str | None = None,
+                 held_out: bool = False):
         torch.set_num_threads(1)
         self.rig, self.env, self.eval_every, self.episodes, self.seed = rig, env, eval_every, episodes, seed
         self.policy = Policy()
@@ -31,6 +32,7 @@ class Evaluator:
         self.token = bus.declare_alive(session, rig, component)
         self.session = session
         self.component = component
+        self.persons, self.held_out = persons, held_out  # labels for the report's held-out-person result
         self.probes = probe_start_ids(env)
         self.probe_obs = probe_states(env, self.probes)
         self.next_milestone = 0  # evaluate the first weights seen at or past each multiple of eval_every
@@ -43,7 +45,8 @@ class Evaluator:
         with_q = self.policy.q_values(self.probe_obs)
         msg = wire.EvalResult(iteration=self.policy.version, avg_steps=res.avg_steps, avg_reward=res.avg_reward,
                               success_rate=res.success_rate, optimality_gap=res.gap if res.gap else float("nan"),
-                              n_episodes=res.episodes, q_values=with_q.astype(np.float32))
+                              n_episodes=res.episodes, q_values=with_q.astype(np.float32),
+                              evaluator=self.component, persons=self.persons, held_out=self.held_out)
         self.pub_eval.put(msg.encode())
         self.pub_stats.put(wire.Stats(component=self.component, values={
             "iteration": res.iteration, "success_rate": res.success_rate, "avg_steps": res.avg_steps,
