@@ -43,3 +43,27 @@ def test_transitions_carry_the_env_face_boxes_frame_by_frame(tmp_path):
                 np.testing.assert_allclose(face, info["face"], rtol=1e-6)
                 with_face += 1
     assert with_face > 0 and without_face > 0  # random actions visit both
+
+
+def test_policy_follows_a_dueling_learner_and_refuses_other_architectures():
+    """`facefind up --set dueling=true`: the actors must act with the dueling head, not refuse it."""
+    import torch
+
+    from facefind_common.network import QNetwork
+    from services.actor.actor import Policy
+
+    torch.manual_seed(0)
+    learner_net = QNetwork(dueling=True).eval()
+    policy = Policy()
+    assert policy.load(wire.Weights.from_state_dict(learner_net.state_dict(), version=7, run="r.0"))
+    assert policy.net.dueling and policy.version == 7 and policy.refused == 0
+    frames = np.random.default_rng(0).integers(0, 256, (5, 84, 84), dtype=np.uint8)
+    with torch.inference_mode():
+        expected = learner_net(torch.from_numpy(frames)).numpy()
+    np.testing.assert_allclose(policy.q_values(frames), expected, rtol=1e-5, atol=1e-6)
+    # and back to the plain head when a (restarted) learner trains that one
+    assert policy.load(wire.Weights.from_state_dict(QNetwork().state_dict(), version=8, run="r.1"))
+    assert not policy.net.dueling
+    foreign = QNetwork(n_actions=4)  # weights of another action space: refused, counted, policy kept
+    assert not policy.load(wire.Weights.from_state_dict(foreign.state_dict(), version=9, run="r.2"))
+    assert policy.refused == 1 and policy.version == 8

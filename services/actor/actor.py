@@ -68,8 +68,16 @@ def build_env(rig: str, env: str, dataset: str | None, persons: str):
     return make_replay_env(dataset or default_capture(rig, ids), rig=rig, persons=list(ids))
 
 
+def _heads() -> dict[str, bool]:
+    """arch fingerprint -> dueling, for the two heads a learner may train (DQNConfig.dueling)."""
+    return {wire.arch_fingerprint(QNetwork(dueling=d).state_dict()): d for d in (False, True)}
+
+
 class Policy:
-    """The online network as the actor holds it: swapped in place when newer weights arrive."""
+    """The online network as the actor holds it: swapped in place when newer weights arrive. It follows the
+    learner's head (plain or dueling); weights of any other architecture are refused and counted."""
+
+    HEADS = _heads()
 
     def __init__(self):
         self.net = QNetwork().eval()
@@ -80,8 +88,11 @@ class Policy:
 
     def load(self, weights: wire.Weights) -> bool:
         if weights.arch != self.arch:
-            self.refused += 1  # weights of another architecture: keep acting with what we have
-            return False
+            if weights.arch not in self.HEADS:
+                self.refused += 1  # weights of another architecture: keep acting with what we have
+                return False
+            self.net = QNetwork(dueling=self.HEADS[weights.arch]).eval()
+            self.arch = weights.arch
         self.net.load_state_dict(weights.state_dict())
         self.version, self.run = weights.version, weights.run
         return True
