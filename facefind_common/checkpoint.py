@@ -41,6 +41,21 @@ def checkpoint_path(directory: str | Path) -> Path:
     return Path(directory) / FILENAME
 
 
+def online_weights(path: str | Path) -> tuple[dict[str, torch.Tensor], int]:
+    """The online network's tensors and update count from a checkpoint: its file, its folder, or the run
+    folder holding checkpoint/ (what `facefind train` and the learner write). Checked like `read`."""
+    path = Path(path)
+    for candidate in (path, checkpoint_path(path), checkpoint_path(path / "checkpoint")):
+        if candidate.is_file():
+            path = candidate
+            break
+    tensors, meta = read(path)
+    online = {k.split("/", 1)[1]: v for k, v in tensors.items() if k.startswith("online/")}
+    if not online:
+        raise CheckpointError(f"{path}: no online network in this checkpoint")
+    return online, int(meta.get("counters", {}).get("updates", 0))
+
+
 def save(directory: str | Path, learner, config: dict, counters: dict, rng: np.random.Generator) -> Path:
     """Write the learner, counters and RNG states (python, numpy `rng`, torch) to <directory>/checkpoint."""
     path = checkpoint_path(directory)

@@ -67,3 +67,42 @@ def test_policy_follows_a_dueling_learner_and_refuses_other_architectures():
     foreign = QNetwork(n_actions=4)  # weights of another action space: refused, counted, policy kept
     assert not policy.load(wire.Weights.from_state_dict(foreign.state_dict(), version=9, run="r.2"))
     assert policy.refused == 1 and policy.version == 8
+
+
+def test_actor_pinned_to_a_checkpoint_acts_with_it_and_ignores_bus_weights(tmp_path):
+    """Deployment: `--weights RUN` acts with the trained online network, whatever a learner publishes."""
+    import subprocess
+    import sys
+
+    import torch
+
+    from facefind_common import checkpoint
+    from facefind_common.dqn import DQNConfig, DQNLearner
+
+    torch.manual_seed(3)
+    cfg = DQNConfig(dueling=True)
+    learner = DQNLearner(cfg)
+    learner.updates = 4321
+    run = tmp_path / "run"
+    checkpoint.save(run / "checkpoint", learner, cfg.to_dict(), {}, np.random.default_rng(0))
+    g = small_ptz_grid()
+    path = make_capture(tmp_path / "ptz.mcap", g, centred_at((1, 1), scale=1.0))
+    actor_cfg = ActorConfig(rig="ptz", actor_id="actor-p", epsilon="0", max_episodes=3, weights=str(run))
+    with bus.open_session("peer", listen=[f"tcp/127.0.0.1:{free_port()}"]) as session:
+        actor = Actor(actor_cfg, session, env=make_replay_env(path))
+        try:
+            assert actor.policy.version == 4321 and actor.policy.net.dueling
+            other = wire.Weights.from_state_dict(DQNLearner(DQNConfig()).online.state_dict(), version=9999, run="x.0")
+            actor.weights.offer(other)  # what a learner on the bus would hand it
+            actor.run()
+        finally:
+            actor.close()
+    assert actor.policy.version == 4321 and actor.weight_swaps == 0
+    frames = np.stack([wire.decode(p).frames[0] for p in actor.buffer])
+    with torch.inference_mode():
+        expected = learner.online(torch.from_numpy(frames)).argmax(1).numpy()
+    assert [wire.decode(p).actions[0] for p in actor.buffer] == expected.tolist()  # greedy = the checkpoint's
+    for bad, why in ((tmp_path / "nowhere", "no checkpoint"), (path, "")):
+        proc = subprocess.run([sys.executable, "-m", "services.actor", "--weights", str(bad)], capture_output=True,
+                              text=True, timeout=60)
+        assert proc.returncode == 2 and "--weights" in proc.stderr and why in proc.stderr.lower()

@@ -51,6 +51,7 @@ class ActorConfig:
     seed: int = 0
     max_episodes: int | None = None  # for tests and benchmarks
     torch_threads: int = 1
+    weights: str | None = None  # a checkpoint to act with; weights on the bus are then ignored (deployment)
 
 
 def build_env(rig: str, env: str, dataset: str | None, persons: str):
@@ -97,6 +98,15 @@ class Policy:
         self.version, self.run = weights.version, weights.run
         return True
 
+    def load_file(self, path: str) -> None:
+        """Pins the policy to a checkpoint's online network (deployment); CheckpointError says why not."""
+        from facefind_common.checkpoint import CheckpointError, online_weights
+
+        tensors, updates = online_weights(path)
+        weights = wire.Weights.from_state_dict(tensors, version=updates, run="file")
+        if not self.load(weights):
+            raise CheckpointError(f"{path}: not a facefind Q-network (architecture {weights.arch})")
+
     def q_values(self, obs: np.ndarray) -> np.ndarray:
         with torch.inference_mode():
             return self.net(torch.from_numpy(np.ascontiguousarray(obs))).numpy()
@@ -122,6 +132,8 @@ class Actor:
         self.session = session
         self.env = env if env is not None else build_env(cfg.rig, cfg.env, cfg.dataset, cfg.persons)
         self.policy = Policy()
+        if cfg.weights:
+            self.policy.load_file(cfg.weights)
         self.counter = wire.DecodeCounter()
         self.weights = bus.WeightsSubscriber(session, cfg.rig, counter=self.counter)
         self.pub_transitions = bus.declare_publisher(session, bus.transitions_key(cfg.rig, cfg.actor_id))
@@ -160,6 +172,9 @@ class Actor:
         self._fetch.start()
 
     def poll_weights(self) -> None:
+        if self.cfg.weights:
+            self.weights.poll()  # pinned to a file: drain, never swap
+            return
         new = self.weights.poll()
         if new is None and self._fetched is not None:
             new, self._fetched = self.weights.offer(self._fetched), None
@@ -303,6 +318,9 @@ def parse_args(argv=None) -> tuple[ActorConfig, argparse.Namespace]:
     p.add_argument("--n-actors", type=int, default=d.n_actors)
     p.add_argument("--epsilon", default=d.epsilon, help="apex | linear | a fixed value in [0, 1]")
     p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--weights", default=None, metavar="CHECKPOINT",
+                   help="act with this checkpoint (file, or the run folder of facefind train / the learner) "
+                        "and ignore weights on the bus")
     p.add_argument("--max-episodes", type=int, default=None)
     p.add_argument("--evaluate", action="store_true", help="run as the evaluator (greedy, held-out starts)")
     p.add_argument("--eval-every", type=int, default=5000, help="evaluator: every this many weights versions")
@@ -323,6 +341,13 @@ def parse_args(argv=None) -> tuple[ActorConfig, argparse.Namespace]:
                 parse_persons(text)
         except ValueError as e:
             p.error(f"{flag} {text!r}: {e} (write ids like 0-9,12)")
+    if a.weights:
+        from facefind_common.checkpoint import CheckpointError, online_weights
+
+        try:
+            online_weights(a.weights)
+        except CheckpointError as e:
+            p.error(f"--weights: {e}")
     if not 0 <= a.index < max(a.n_actors, 1):
         p.error(f"--index {a.index} must lie in 0..{a.n_actors - 1}")
     if a.actor_id == "auto":
@@ -332,7 +357,8 @@ def parse_args(argv=None) -> tuple[ActorConfig, argparse.Namespace]:
     cfg = ActorConfig(rig=a.rig, actor_id=a.actor_id or ("evaluator" if a.evaluate else f"actor-{a.index}"),
                       env=a.env, dataset=a.dataset, persons=a.persons,
                       connect=tuple(a.connect or ActorConfig.connect), mode=a.mode, index=a.index,
-                      n_actors=a.n_actors, epsilon=a.epsilon, seed=a.seed, max_episodes=a.max_episodes)
+                      n_actors=a.n_actors, epsilon=a.epsilon, seed=a.seed, max_episodes=a.max_episodes,
+                      weights=a.weights)
     return cfg, a
 
 

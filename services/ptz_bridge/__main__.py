@@ -59,6 +59,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--index", type=int, default=0, help="Ape-X epsilon: this actor's index")
     g.add_argument("--n-actors", type=int, default=1)
     g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--weights", default=None, metavar="CHECKPOINT",
+                   help="act with this checkpoint (file or run folder) instead of the learner's weights")
     g.add_argument("--max-episodes", type=int, default=None)
     g = p.add_argument_group("camera")
     g.add_argument("--model", default="EVI-D70", choices=sorted(MODELS))
@@ -139,6 +141,14 @@ def _run(args, stop: threading.Event) -> int:
         except ValueError as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
+    if args.weights:
+        from facefind_common.checkpoint import CheckpointError, online_weights
+
+        try:
+            online_weights(args.weights)  # before the camera moves: a bad file is the user's to fix
+        except CheckpointError as e:
+            print(f"error: --weights: {e}", file=sys.stderr)
+            return 2
     try:
         open_transport(args.camera)  # a malformed URL will not get better by retrying
     except ValueError as e:
@@ -162,7 +172,7 @@ def _run(args, stop: threading.Event) -> int:
         actor_cfg = ActorConfig(rig=RIG, actor_id=args.id, env="camera",
                                 connect=tuple(args.connect or ActorConfig.connect), mode=args.zenoh_mode,
                                 index=args.index, n_actors=args.n_actors, epsilon=args.epsilon, seed=args.seed,
-                                max_episodes=args.max_episodes)
+                                max_episodes=args.max_episodes, weights=args.weights)
         with bus.open_session(actor_cfg.mode, connect=actor_cfg.connect) as session:
             bridge = Bridge(actor_cfg, session, world, BridgeConfig())
             bridge.stop = stop
