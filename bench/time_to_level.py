@@ -11,8 +11,9 @@ held-out starts (100 greedy episodes, the paper's protocol). Printed: a table an
 up / train (< 1: the distributed system gets there sooner).
 
 What still differs, by design of the two systems: up's actors use Ape-X per-actor epsilons (0.4, 0.4^8 for 2
-actors) and the learner enforces the replay ratio (32 = batch 32 / one update per env step, train's own); up's
-evaluator runs beside training (its first round is on the initial weights), train's pauses it.
+actors; --epsilon linear gives them train's schedule) and the learner enforces the replay ratio (32 = batch
+32 / one update per env step, train's own); up's evaluator runs beside training (its first round is on the
+initial weights), train's pauses it.
 
 --budget S caps each run: up gets --time-budget S, train is interrupted (SIGINT) after S seconds. A run that
 does not reach the level reports its best eval and the ratio becomes a bound or n/a.
@@ -109,7 +110,7 @@ def run_up(env: str, args, run_dir: Path, sets: list[str]) -> Outcome:
     argv = facefind("up", "--rig", RIG, "--actors", str(args.actors), "--env", env, "--persons", args.persons,
                     "--until-success", str(args.level), "--no-record", "--dataset", str(args.dataset),
                     "--time-budget", str(args.budget), "--run-dir", str(run_dir), "--port", str(free_port()),
-                    "--eval-every", str(args.eval_every), *sets)
+                    "--eval-every", str(args.eval_every), "--epsilon", args.epsilon, *sets)
     log = run_dir.parent / f"{run_dir.name}.log"
     child = Child(f"up-{env}", argv, log)
     wall, killed = supervise(child, args.budget + GRACE_S, signal.SIGTERM, lambda: last_line_with(log, "eval"))
@@ -198,6 +199,7 @@ def main() -> int:
     p.add_argument("--envs", default="sim,replay", help="comma list of sim, replay")
     p.add_argument("--systems", default="up,train", help="comma list of up, train, in run order")
     p.add_argument("--actors", type=int, default=2, help="up: actor processes")
+    p.add_argument("--epsilon", default="apex", help="up: the actors' exploration (apex | linear | a number)")
     p.add_argument("--persons", default="0")
     p.add_argument("--dataset", type=Path, default=None,
                    help="capture (default: the `facefind capture --rig arm --persons P` one)")
