@@ -238,8 +238,9 @@ def train(env, cfg: DQNConfig, *, eval_fn: EvalFn | None = None, on_progress: Pr
 
     eval_fn(learner) -> dict is called every eval_every_updates updates and at the end; each result (with
     "updates" and "env_steps" added) goes to on_progress as stats["eval"] and into TrainResult.evals.
-    With checkpoint_dir, a checkpoint is written every checkpoint_every_updates updates and at the end;
-    resume=True continues from the one there (counters, weights, optimiser, RNG; the replay refills).
+    With checkpoint_dir, a checkpoint is written every checkpoint_every_updates updates and at the end, and
+    the best evaluation's weights (success, then fewer steps) to checkpoint_dir/best; resume=True continues
+    from the one there (counters, weights, optimiser, RNG; the replay refills).
     stop() -> True ends the run early, like reaching total_env_steps (final eval and checkpoint included).
     """
     from . import checkpoint as ckpt  # checkpoint imports nothing from here; this keeps the graph acyclic
@@ -279,10 +280,23 @@ def train(env, cfg: DQNConfig, *, eval_fn: EvalFn | None = None, on_progress: Pr
         if checkpoint_dir is not None:
             ckpt.save(Path(checkpoint_dir), learner, cfg.to_dict(), counters, rng)
 
+    best: list[tuple[float, float]] = []
+    best_file = None if checkpoint_dir is None else ckpt.checkpoint_path(Path(checkpoint_dir) / "best")
+    if resume and best_file is not None and best_file.is_file():  # a resumed run keeps its best so far
+        kept = ckpt.read(best_file)[1]["counters"].get("eval", {})
+        best.append((float(kept.get("success_rate", -1.0)), -float(kept.get("avg_steps", math.inf))))
+
     def run_eval() -> None:
         if eval_fn is not None:
             result = {"updates": learner.updates, "env_steps": counters["env_steps"], **eval_fn(learner)}
             evals.append(result)
+            # The curves are not monotone (Fig 6): keep the best-evaluated weights for deployment as well.
+            key = (float(result.get("success_rate", math.nan)), -float(result.get("avg_steps", math.nan)))
+            if checkpoint_dir is not None and math.isfinite(sum(key)) and (not best or key > best[0]):
+                best[:] = [key]
+                kept = {k: result[k] for k in ("updates", "success_rate", "avg_steps", "avg_reward", "gap")
+                        if k in result}
+                ckpt.save(Path(checkpoint_dir) / "best", learner, cfg.to_dict(), {**counters, "eval": kept}, rng)
             if on_progress is not None:
                 on_progress(stats(eval=result))
 

@@ -176,6 +176,9 @@ def run(args) -> int:
         print(f"final eval @ {final['updates']} updates: success {final['success_rate']:.3f}, "
               f"avg steps {final['avg_steps']:.2f}, avg reward {final['avg_reward']:.3f}, "
               f"oracle {final['oracle_steps']}, gap {final['gap']}")
+        best = max(result.evals, key=lambda e: (e["success_rate"], -e["avg_steps"]))
+        print(f"best eval @ {best['updates']} updates: success {best['success_rate']:.3f}, avg steps "
+              f"{best['avg_steps']:.2f}; its weights: {run_dir / 'checkpoint' / 'best'} (--weights)")
     return 0
 
 

@@ -235,3 +235,36 @@ def test_stop_ends_the_run_early_with_a_final_eval_and_checkpoint(tmp_path):
                    on_progress=seen.append, checkpoint_dir=tmp_path, stop=lambda: len(seen) >= 3)
     assert result.stats["env_steps"] == 3 * FAST["progress_every_steps"] < FAST["total_env_steps"]
     assert result.evals and (tmp_path / "checkpoint.safetensors").exists()
+
+
+def test_best_evaluation_weights_are_kept_beside_the_latest(tmp_path):
+    """The curves are not monotone: checkpoint/best holds the weights of the best eval (success, then steps),
+    also across a resume, and `--weights` can load it."""
+    from facefind_common import checkpoint as ckpt
+
+    env = gym.make(testenv.ENV_ID)
+    scores = [0.2, 0.9] + [0.5] * 40
+    used: list[tuple[float, dict]] = []
+
+    def eval_fn(learner):
+        s = scores[len(used)]
+        used.append((s, {k: v.clone() for k, v in learner.online.state_dict().items()}))
+        return {"success_rate": s, "avg_steps": 5.0}
+
+    def kept() -> float:
+        return ckpt.read(ckpt.checkpoint_path(tmp_path / "best"))[1]["counters"]["eval"]["success_rate"]
+
+    cfg = DQNConfig(**{**FAST, "eval_every_updates": 10, "total_env_steps": FAST["learning_starts"] + 20})
+    train(env, cfg, eval_fn=eval_fn, checkpoint_dir=tmp_path)
+    assert len(used) >= 2 and kept() == 0.9
+    best, _ = ckpt.online_weights(tmp_path / "best")
+    for k, v in used[1][1].items():
+        assert torch.equal(best[k], v)
+    # resumed (the replay refills first): the 0.9 kept before the resume is not replaced by lower scores
+    n = len(used)
+    train(env, dataclasses.replace(cfg, total_env_steps=FAST["learning_starts"] + 200), eval_fn=eval_fn,
+          checkpoint_dir=tmp_path, resume=True)
+    assert len(used) > n + 1
+    assert kept() == 0.9
+    for k, v in used[1][1].items():
+        assert torch.equal(ckpt.online_weights(tmp_path / "best")[0][k], v)
