@@ -55,7 +55,7 @@ def evaluate(env, act: Callable[[np.ndarray], np.ndarray], *, episodes: int = 10
             starts = rng.choice(pool, size=episodes, replace=len(pool) < episodes)
     n = episodes if starts is None else len(starts)
     obs, chosen = [], []
-    envs = [env] + [_clone(env) for _ in range(n - 1)]
+    envs = [env] + [clone_env(env) for _ in range(n - 1)]
     for i, e in enumerate(envs):
         if starts is not None:
             o, info = e.reset(options={"start": int(starts[i])})
@@ -86,7 +86,7 @@ def evaluate(env, act: Callable[[np.ndarray], np.ndarray], *, episodes: int = 10
                       starts=chosen, steps=steps.tolist(), successes=success.tolist())
 
 
-def _clone(env):
+def clone_env(env):
     """A second env over the same world (replay: shares the arrays; live: shares the render cache)."""
     from .envs import FaceFindEnv
 

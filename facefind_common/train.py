@@ -17,9 +17,11 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
+
 from . import bus, wire
 from .dqn import DQNConfig
-from .evaluate import evaluate, probe_start_ids, probe_states
+from .evaluate import clone_env, evaluate, probe_start_ids, probe_states
 
 
 def parse_overrides(pairs: list[str]) -> dict:
@@ -53,6 +55,7 @@ def make_eval_fn(eval_env, episodes: int = 100, seed: int = 1234, log=None, reco
     writes them) and `held_out` (none of them trained on) label it for the report."""
     probes = probe_start_ids(eval_env)
     probe_obs = probe_states(eval_env, probes)
+    rounds = [0]
 
     def eval_fn(learner) -> dict:
         res = evaluate(eval_env, learner.act, episodes=episodes, iteration=learner.updates, seed=seed)
@@ -66,9 +69,49 @@ def make_eval_fn(eval_env, episodes: int = 100, seed: int = 1234, log=None, reco
                                    optimality_gap=res.gap if res.gap is not None else float("nan"),
                                    q_values=q.astype("float32"), evaluator="train", persons=persons,
                                    held_out=held_out))
+            for i, start in enumerate(res.starts[:EXAMPLE_EPISODES]):
+                for msg in example_episode(eval_env, learner, start, episode=rounds[0] * EXAMPLE_EPISODES + i):
+                    record(msg)
+        rounds[0] += 1
         return out
 
     return eval_fn
+
+
+EXAMPLE_EPISODES = 4  # greedy episodes per evaluation recorded whole, for the report's Fig 8
+
+
+def example_episode(env, learner, start: int, episode: int) -> list[wire.Message]:
+    """One greedy episode from `start` as the distributed evaluator's actor would publish it: Transitions
+    (frames, actions, poses, face boxes) and EpisodeStats, actor id "train-eval"."""
+    e = clone_env(env)
+    obs, info = e.reset(options={"start": int(start)})
+    frames, poses, faces = [obs.reshape(84, 84)], [info["pose"]], [info.get("face")]
+    actions, rewards, terminated, truncated = [], [], [], []
+    while True:
+        a = int(learner.act(obs[None])[0])
+        obs, r, term, trunc, info = e.step(a)
+        frames.append(obs.reshape(84, 84))
+        poses.append(info["pose"])
+        faces.append(info.get("face"))
+        actions.append(a)
+        rewards.append(r)
+        terminated.append(term)
+        truncated.append(trunc)
+        if term or trunc:
+            break
+    rig = e.grid.rig
+    n = len(actions)
+    seg = wire.Transitions(
+        rig=rig, actor="train-eval", episode=episode, first_step=0, frames=np.stack(frames),
+        actions=np.asarray(actions, np.uint8), rewards=np.asarray(rewards, np.float32),
+        terminated=np.asarray(terminated, bool), truncated=np.asarray(truncated, bool),
+        weights_version=np.full(n, learner.updates, np.int64), poses=np.asarray(poses, np.float32),
+        faces=np.asarray([f if f is not None else (np.nan,) * 4 for f in faces], np.float32), real=False)
+    stats = wire.EpisodeStats(rig=rig, actor="train-eval", episode=episode, steps=n,
+                              episode_return=float(sum(rewards)), success=bool(info["success"]), epsilon=0.0,
+                              weights_version=learner.updates, start_pose=tuple(poses[0]))
+    return [seg, stats]
 
 
 def default_capture(rig: str, persons: tuple[int, ...], variants: tuple[int, ...] = (0,)) -> Path:
@@ -133,6 +176,13 @@ def run(args) -> int:
     rig = env_desc["rig"]
     recording = McapLogWriter(run_dir / "recording", wire.SCHEMAS)
     stats_topic, eval_topic = bus.stats_key(rig, "learner"), bus.eval_key(rig)
+
+    def topic_of(msg: wire.Message) -> str:  # the keys the distributed services would publish on
+        if isinstance(msg, wire.Transitions):
+            return bus.transitions_key(rig, msg.actor)
+        if isinstance(msg, wire.EpisodeStats):
+            return bus.episodes_key(rig, msg.actor)
+        return eval_topic
     bar = tqdm(total=cfg.total_env_steps, desc="train", unit="step", dynamic_ncols=True)
     last_eval: dict = {}
     t0 = time.perf_counter()
@@ -155,7 +205,7 @@ def run(args) -> int:
             stop.set()
 
     eval_fn = make_eval_fn(eval_env, log=lambda row: log({**row, "wall_s": time.perf_counter() - t0}),
-                           record=lambda msg: recording.write(eval_topic, msg.encode()),
+                           record=lambda msg: recording.write(topic_of(msg), msg.encode()),
                            persons=format_persons(eval_persons or persons),
                            held_out=bool(eval_persons) and not set(eval_persons) & set(persons))
     # Reaching the level, Ctrl-C or SIGTERM end the loop the same way: final eval, checkpoint, closed files.

@@ -457,3 +457,7 @@ def test_train_with_held_out_persons_reports_them(tmp_path):
     md = (run / report.REPORT).read_text()
     assert "train (held-out persons 7)" in md
     assert any(ln.startswith("- **Held-out persons** (`train`, persons 7") for ln in md.splitlines())
+    # Fig 8 from the greedy example episodes train records at each evaluation, face boxes included
+    segs = [m for _, _, m in raw_messages(sorted(run.glob("recording*.mcap"))) if isinstance(m, wire.Transitions)]
+    assert segs and {s.actor for s in segs} == {"train-eval"} and all(s.faces is not None for s in segs)
+    assert (run / report.FIG8).exists() and "no Transitions recorded" not in md
