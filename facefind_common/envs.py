@@ -274,6 +274,11 @@ class FaceFindEnv(gym.Env):
         return tuple(min(max(float(v), 0.0), 1.0) for v in (x / w, y / h, bw / w, bh / h))
 
 
+def faces_array(faces) -> np.ndarray:
+    """A list of info["face"] values (tuple or None) as Transitions.faces rows: NaN where there is no face."""
+    return np.asarray([f if f is not None else (np.nan,) * 4 for f in faces], np.float32).reshape(-1, 4)
+
+
 def make_replay_env(dataset: str | Path | ds.CaptureData, rig: str | None = None, scenes: list[int] | None = None,
                     persons: list[int] | None = None, **kwargs) -> FaceFindEnv:
     """A replay env over a capture. `persons` selects scenes by person id (train on A, evaluate on B)."""

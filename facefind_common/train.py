@@ -84,6 +84,8 @@ EXAMPLE_EPISODES = 4  # greedy episodes per evaluation recorded whole, for the r
 def example_episode(env, learner, start: int, episode: int) -> list[wire.Message]:
     """One greedy episode from `start` as the distributed evaluator's actor would publish it: Transitions
     (frames, actions, poses, face boxes) and EpisodeStats, actor id "train-eval"."""
+    from .envs import faces_array
+
     e = clone_env(env)
     obs, info = e.reset(options={"start": int(start)})
     frames, poses, faces = [obs.reshape(84, 84)], [info["pose"]], [info.get("face")]
@@ -107,7 +109,7 @@ def example_episode(env, learner, start: int, episode: int) -> list[wire.Message
         actions=np.asarray(actions, np.uint8), rewards=np.asarray(rewards, np.float32),
         terminated=np.asarray(terminated, bool), truncated=np.asarray(truncated, bool),
         weights_version=np.full(n, learner.updates, np.int64), poses=np.asarray(poses, np.float32),
-        faces=np.asarray([f if f is not None else (np.nan,) * 4 for f in faces], np.float32), real=False)
+        faces=faces_array(faces), real=False)
     stats = wire.EpisodeStats(rig=rig, actor="train-eval", episode=episode, steps=n,
                               episode_return=float(sum(rewards)), success=bool(info["success"]), epsilon=0.0,
                               weights_version=learner.updates, start_pose=tuple(poses[0]))

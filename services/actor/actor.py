@@ -201,7 +201,9 @@ class Actor:
     def segment_message(self, seg, episode: int, first_step: int, poses, faces=None) -> bytes:
         """`faces`: the env's normalised face box (or None) per frame, sent when the env reports them."""
         if faces is not None:
-            faces = np.asarray([f if f is not None else (np.nan,) * 4 for f in faces], np.float32)
+            from facefind_common.envs import faces_array
+
+            faces = faces_array(faces)
         return wire.Transitions(
             rig=self.cfg.rig, actor=self.cfg.actor_id, run=self.policy.run, episode=episode, first_step=first_step,
             frames=seg.frames.reshape(len(seg.frames), 84, 84), actions=seg.actions.astype(np.uint8),
