@@ -69,7 +69,9 @@ def make_eval_fn(eval_env, episodes: int = 100, seed: int = 1234, log=None, reco
                                    optimality_gap=res.gap if res.gap is not None else float("nan"),
                                    q_values=q.astype("float32"), evaluator="train", persons=persons,
                                    held_out=held_out))
-            for i, start in enumerate(res.starts[:EXAMPLE_EPISODES]):
+            # the longest searches (by the oracle) among this round's starts: from foot to head, as in Fig 8
+            longest = sorted(set(res.starts), key=lambda st: (-eval_env.unwrapped.oracle_steps(st), st))
+            for i, start in enumerate(longest[:EXAMPLE_EPISODES]):
                 for msg in example_episode(eval_env, learner, start, episode=rounds[0] * EXAMPLE_EPISODES + i):
                     record(msg)
         rounds[0] += 1
