@@ -10,10 +10,10 @@ Both get the same --set DQNConfig overrides and evaluate every --eval-every upda
 held-out starts (100 greedy episodes, the paper's protocol). Printed: a table and, per env, the ratio
 up / train (< 1: the distributed system gets there sooner).
 
-What still differs, by design of the two systems: up's actors use Ape-X per-actor epsilons (0.4, 0.4^8 for 2
-actors; --epsilon linear gives them train's schedule) and the learner enforces the replay ratio (32 = batch
-32 / one update per env step, train's own); up's evaluator runs beside training (its first round is on the
-initial weights), train's pauses it.
+What still differs, by design of the two systems: up's actors follow train's epsilon schedule by learner
+updates rather than env steps (--epsilon apex gives them the Ape-X per-actor epsilons 0.4 and 0.4^8), the
+learner enforces the replay ratio (32 = batch 32 / one update per env step, train's own), and up's
+evaluator runs beside training (its first round is on the initial weights), train's pauses it.
 
 --budget S caps each run: up gets --time-budget S, train is interrupted (SIGINT) after S seconds. A run that
 does not reach the level reports its best eval and the ratio becomes a bound or n/a.
@@ -199,7 +199,7 @@ def main() -> int:
     p.add_argument("--envs", default="sim,replay", help="comma list of sim, replay")
     p.add_argument("--systems", default="up,train", help="comma list of up, train, in run order")
     p.add_argument("--actors", type=int, default=2, help="up: actor processes")
-    p.add_argument("--epsilon", default="apex", help="up: the actors' exploration (apex | linear | a number)")
+    p.add_argument("--epsilon", default="linear", help="up: the actors' exploration (linear | apex | a number)")
     p.add_argument("--persons", default="0")
     p.add_argument("--dataset", type=Path, default=None,
                    help="capture (default: the `facefind capture --rig arm --persons P` one)")

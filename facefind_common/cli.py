@@ -122,9 +122,9 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("--set", action="append", metavar="KEY=VALUE", help="learner DQNConfig override")
     u.add_argument("--dataset", type=Path, default=None, help="capture for replay actors and the evaluator")
     u.add_argument("--eval-every", type=int, default=5000, help="evaluator: every this many updates")
-    u.add_argument("--epsilon", default="apex",
-                   help="actors' exploration: apex (per-actor eps_i = 0.4^(1+7i/(N-1))), linear (facefind train's "
-                        "schedule, over learner updates) or a fixed number")
+    u.add_argument("--epsilon", default="linear",
+                   help="actors' exploration: linear (facefind train's schedule over learner updates, the default), "
+                        "apex (the Ape-X extension: per-actor eps_i = 0.4^(1+7i/(N-1))) or a fixed number")
     u.set_defaults(func=_up)
 
     for name in SERVICES:

@@ -37,7 +37,7 @@ class UpConfig:
     learner_args: list[str] = field(default_factory=list)
     eval_every: int = 5000
     dataset: Path | None = None  # a capture to use instead of rendering the default one
-    epsilon: str = "apex"  # actors: apex (per-actor Ape-X epsilons) | linear (train's schedule) | a number
+    epsilon: str = "linear"  # actors: linear (train's schedule) | apex (Ape-X per-actor, an extension) | a number
 
 
 def _actor_envs(cfg: UpConfig) -> list[str]:
@@ -61,7 +61,7 @@ def commands(cfg: UpConfig, run_dir: Path, dataset: Path | None = None) -> dict[
         out[f"actor-{i}"] = service_argv("services.actor", *rig, *c, "--env", env, "--persons", cfg.persons,
                                          *(data if env == "replay" else []),
                                          "--index", str(i), "--n-actors", str(cfg.actors),
-                                         *(["--epsilon", cfg.epsilon] if cfg.epsilon != "apex" else []))
+                                         *(["--epsilon", cfg.epsilon] if cfg.epsilon != "linear" else []))
     out["evaluator"] = service_argv("services.actor", *rig, *c, "--evaluate", "--persons", cfg.persons, *data,
                                     "--eval-every", str(cfg.eval_every),
                                     *(["--eval-persons", cfg.eval_persons] if cfg.eval_persons else []))

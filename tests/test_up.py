@@ -31,16 +31,16 @@ def test_up_runs_every_service_and_stops_by_itself(tmp_path, small_ptz_capture):
 
 
 def test_up_passes_the_exploration_choice_to_actors_only(tmp_path):
-    """`facefind up --epsilon linear` runs train's schedule in every actor; the evaluator stays greedy."""
+    """`facefind up --epsilon apex` gives every actor the Ape-X epsilons; the evaluator stays greedy."""
     from facefind_common.up import UpConfig, commands
 
     default = commands(UpConfig(rig="arm", env="replay"), tmp_path)
-    assert all("--epsilon" not in argv for argv in default.values())  # apex: the actor's own default
-    linear = commands(UpConfig(rig="arm", env="replay", epsilon="linear"), tmp_path)
-    actors = [argv for name, argv in linear.items() if name.startswith("actor-")]
+    assert all("--epsilon" not in argv for argv in default.values())  # linear: the actor's own default
+    apex = commands(UpConfig(rig="arm", env="replay", epsilon="apex"), tmp_path)
+    actors = [argv for name, argv in apex.items() if name.startswith("actor-")]
     assert len(actors) == 2
-    assert all(argv[argv.index("--epsilon") + 1] == "linear" for argv in actors)
-    assert "--epsilon" not in linear["evaluator"]
+    assert all(argv[argv.index("--epsilon") + 1] == "apex" for argv in actors)
+    assert "--epsilon" not in apex["evaluator"]
     bad = subprocess.run([sys.executable, "-m", "facefind_common.cli", "up", "--epsilon", "1.5"],
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "--epsilon must be" in bad.stderr

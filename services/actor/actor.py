@@ -41,7 +41,9 @@ class ActorConfig:
     mode: str = "client"
     index: int = 0  # this actor's index among n_actors (Ape-X epsilon)
     n_actors: int = 1
-    epsilon: str = "apex"  # apex | linear | a fixed float
+    # linear: facefind train's schedule over the learner's updates (the paper's single schedule, the default);
+    # apex: the Ape-X per-actor epsilon, an extension like the DQN ones (off by default); or a fixed float
+    epsilon: str = "linear"
     # linear: decay over the learner's first updates (weights versions); 10k = facefind train's 12k env steps
     # less the 2k collected before the first update
     eps_decay_updates: int = 10_000

@@ -55,7 +55,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--zenoh-mode", choices=("client", "peer"), default="client")
     g.add_argument("--id", default=COMPONENT, help=f"component id (default {COMPONENT})")
     g = p.add_argument_group("acting (collect)")
-    g.add_argument("--epsilon", default="apex", help="apex | linear | a fixed value in [0, 1]")
+    g.add_argument("--epsilon", default="linear", help="linear (default) | apex | a fixed value in [0, 1]")
     g.add_argument("--index", type=int, default=0, help="Ape-X epsilon: this actor's index")
     g.add_argument("--n-actors", type=int, default=1)
     g.add_argument("--seed", type=int, default=0)
