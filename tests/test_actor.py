@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from netutil import free_port
+from netutil import free_port, wait_until
 from synthetic import centred_at, make_capture, small_ptz_grid
 
 from facefind_common import bus, wire
@@ -106,3 +106,42 @@ def test_actor_pinned_to_a_checkpoint_acts_with_it_and_ignores_bus_weights(tmp_p
         proc = subprocess.run([sys.executable, "-m", "services.actor", "--weights", str(bad)], capture_output=True,
                               text=True, timeout=60)
         assert proc.returncode == 2 and "--weights" in proc.stderr and why in proc.stderr.lower()
+
+
+def test_learner_away_buffer_drops_the_oldest_and_counts(tmp_path):
+    """No learner: segments wait in a bounded buffer; when it is full the oldest go, counted."""
+    g = small_ptz_grid()
+    path = make_capture(tmp_path / "ptz.mcap", g, centred_at((1, 1), scale=1.0))
+    cfg = ActorConfig(rig="ptz", actor_id="actor-b", epsilon="1.0", max_episodes=25, buffer_segments=5, seed=2)
+    with bus.open_session("peer", listen=[f"tcp/127.0.0.1:{free_port()}"]) as session:
+        actor = Actor(cfg, session, env=make_replay_env(path))
+        try:
+            actor.run()
+        finally:
+            actor.close()
+    episodes = [wire.decode(p).episode for p in actor.buffer]
+    assert len(episodes) == 5 and actor.dropped_segments == 20 and actor.published_segments == 0
+    assert episodes == list(range(20, 25))  # the newest five (one segment per episode of <= 20 steps)
+
+
+def test_actor_waits_for_a_learner_after_its_start_up_allowance(tmp_path):
+    """Before any learner Stats, an actor stops at its share of learning_starts instead of racing ahead."""
+    import threading
+
+    g = small_ptz_grid()
+    path = make_capture(tmp_path / "ptz.mcap", g, centred_at((1, 1), scale=1.0))
+    cfg = ActorConfig(rig="ptz", actor_id="actor-w", epsilon="1.0", n_actors=4, seed=2)
+    with bus.open_session("peer", listen=[f"tcp/127.0.0.1:{free_port()}"]) as session:
+        actor = Actor(cfg, session, env=make_replay_env(path))
+        runner = threading.Thread(target=actor.run)
+        runner.start()
+        try:
+            wait_until(lambda: actor.throttled_s > 0.2, 30, "the actor to wait")
+            steps = actor.env_steps
+            assert steps == actor.initial_allowance == 2000 // 4
+            wait_until(lambda: actor.throttled_s > 0.4, 30, "more waiting")
+            assert actor.env_steps == steps  # still waiting, no step taken
+        finally:
+            actor.stop.set()
+            runner.join(10)
+            actor.close()

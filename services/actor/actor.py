@@ -6,7 +6,9 @@ stale weights), and publish Stats every couple of seconds.
 
 Learner away: Zenoh drops a put that no subscriber wants, so the actor watches the learner's liveliness
 token and, while it is absent, keeps its segments in a bounded buffer that DROPS THE OLDEST (counted as
-`dropped_segments`); the buffer is flushed when the learner is back. Experience is never paused for.
+`dropped_segments`); the buffer is flushed when the learner is back. The one pause: before it has heard
+from any learner (start-up), an actor produces at most its share of a default learning_starts (2000 / N)
+and waits; after that it follows the learner's `wanted_transitions` credit.
 
 The same loop runs as the evaluator (`--evaluate`): greedy, on the held-out starts, the paper's protocol
 every `eval_every` weights versions, publishing EvalResult instead of transitions.
@@ -25,7 +27,7 @@ import numpy as np
 import torch
 
 from facefind_common import bus, wire
-from facefind_common.dqn import apex_epsilon, linear_epsilon
+from facefind_common.dqn import DQNConfig, apex_epsilon, linear_epsilon
 from facefind_common.network import QNetwork
 from facefind_common.replay import SegmentBuilder
 
@@ -121,8 +123,6 @@ def epsilon_for(cfg: ActorConfig, version: int) -> float:
     if cfg.epsilon == "apex":
         return apex_epsilon(cfg.index, cfg.n_actors) if cfg.n_actors > 1 else 0.4
     if cfg.epsilon == "linear":
-        from facefind_common.dqn import DQNConfig
-
         return linear_epsilon(max(version, 0), DQNConfig(eps_decay_steps=cfg.eps_decay_updates))
     return float(cfg.epsilon)
 
@@ -149,6 +149,7 @@ class Actor:
         self.learner_stats = bus.Inbox(session, bus.stats_key(cfg.rig, "learner"), capacity=8, expect=wire.Stats,
                                        counter=self.counter)
         self.credit: float | None = None
+        self.initial_allowance = DQNConfig().learning_starts // max(cfg.n_actors, 1)
         self.steps_since_credit = 0
         self.throttled_s = 0.0
         self.stop = threading.Event()
@@ -232,8 +233,13 @@ class Actor:
                 share = max(1, int(v.get("actors_live", 1)) or 1)
                 self.credit = (float(v["wanted_transitions"]) - float(v["inserted"])) / share
                 self.steps_since_credit = 0
-        if self.credit is None or not self.learner_present():
-            return False
+        if self.credit is None:
+            # No word from a learner yet (start-up: it is still importing torch). Produce no more than its
+            # share of a default learning_starts: a fast replay actor would otherwise buffer tens of
+            # thousands of random steps that the learner then works through for minutes at the replay ratio.
+            return self.env_steps >= self.initial_allowance
+        if not self.learner_present():
+            return False  # a learner seen before and gone: keep running into the drop-oldest buffer
         return self.steps_since_credit >= self.credit
 
     def handle_control(self) -> None:
