@@ -120,7 +120,8 @@ def run_up(env: str, args, run_dir: Path, sets: list[str]) -> Outcome:
                        f"no summary.json (rc {child.proc.returncode}); log tail:\n{child.tail()}")
     summary = json.loads(summary_path.read_text())
     reached = summary["reason"].startswith("eval success")
-    evals = [{"updates": e["iteration"], "success_rate": e["success_rate"]} for e in summary["evals"]]
+    evals = [{"updates": e["iteration"], "success_rate": e["success_rate"], "wall_s": e.get("wall_s")}
+             for e in summary["evals"]]
     reason = summary["reason"] + (" (killed by the bench after budget + grace)" if killed else "")
     return Outcome(env, "up", str(run_dir), reached, summary["wall_s"] if reached else None, wall, reason, evals)
 
@@ -179,15 +180,26 @@ def ratio(up: Outcome | None, train: Outcome | None) -> str:
     return "n/a (neither reached the level)"
 
 
+def seconds_per_1000_updates(o: Outcome) -> float | None:
+    """Wall seconds per 1000 updates between the first and the last evaluation: the system's speed, apart
+    from how many updates the learning needed."""
+    timed = [e for e in o.evals if e.get("wall_s") is not None and e["updates"] > 0]  # up also evaluates at 0
+    if len(timed) < 2 or timed[-1]["updates"] <= timed[0]["updates"]:
+        return None
+    return 1000 * (timed[-1]["wall_s"] - timed[0]["wall_s"]) / (timed[-1]["updates"] - timed[0]["updates"])
+
+
 def print_table(outcomes: list[Outcome], level: float) -> None:
     print(f"\n{'env':<7}{'system':<7}{'reached':>8}{f'time to {level:g} (s)':>18}{'process (s)':>12}"
-          f"{'evals':>6}  {'best success @ update':<24}reason")
+          f"{'s/1k upd':>9}{'evals':>6}  {'best success @ update':<24}reason")
     for o in outcomes:
         best = o.best()
         best_s = f"{best['success_rate']:.2f} @ {best['updates']}" if best else "-"
         time_s = f"{o.time_s:.0f}" if o.time_s is not None else "-"
+        rate = seconds_per_1000_updates(o)
+        rate_s = f"{rate:.0f}" if rate is not None else "-"
         print(f"{o.env:<7}{o.system:<7}{'yes' if o.reached else 'no':>8}{time_s:>18}{o.process_wall_s:>12.0f}"
-              f"{len(o.evals):>6}  {best_s:<24}{o.reason}")
+              f"{rate_s:>9}{len(o.evals):>6}  {best_s:<24}{o.reason}")
 
 
 def main() -> int:
