@@ -323,22 +323,15 @@ def eval_streams(evals: list[tuple[int, str, wire.EvalResult]],
     evaluators = sorted(streams)
     for t, key_label, e in evals:
         candidates = points.get((e.iteration, e.success_rate, e.avg_steps, e.avg_reward))
-        if e.evaluator:  # it names its stream: match only that evaluator's Stats
-            mine = [c for c in candidates or () if c[0] == e.evaluator]
-            if mine:
-                candidates.remove(mine[0])
-                name, i = mine[0]
-                old = streams[name][i]
-                streams[name][i] = old._replace(t=min(old.t, t), n_episodes=e.n_episodes,
-                                                q_values=None if e.q_values is None else
-                                                np.asarray(e.q_values, np.float32))
-                continue
-            streams.setdefault(e.evaluator, []).append(EvalPoint(
-                t, e.evaluator, e.iteration, e.success_rate, e.avg_steps, e.avg_reward,
-                _oracle(e.avg_steps, _nan(e.optimality_gap)), _nan(e.optimality_gap), e.n_episodes,
-                None if e.q_values is None else np.asarray(e.q_values, np.float32)))
-            continue
         q = None if e.q_values is None else np.asarray(e.q_values, np.float32)
+        if e.evaluator:  # it names its stream: match only that evaluator's Stats
+            candidates = [c for c in candidates or () if c[0] == e.evaluator]
+            if not candidates:
+                streams.setdefault(e.evaluator, []).append(EvalPoint(
+                    t, e.evaluator, e.iteration, e.success_rate, e.avg_steps, e.avg_reward,
+                    _oracle(e.avg_steps, _nan(e.optimality_gap)), _nan(e.optimality_gap), e.n_episodes, q))
+                continue
+            points[(e.iteration, e.success_rate, e.avg_steps, e.avg_reward)].remove(candidates[0])
         if candidates:
             name, i = candidates.pop(0)
             old = streams[name][i]

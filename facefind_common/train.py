@@ -187,6 +187,7 @@ def run(args) -> int:
         if isinstance(msg, wire.EpisodeStats):
             return bus.episodes_key(rig, msg.actor)
         return eval_topic
+
     bar = tqdm(total=cfg.total_env_steps, desc="train", unit="step", dynamic_ncols=True)
     last_eval: dict = {}
     t0 = time.perf_counter()
