@@ -10,15 +10,21 @@ Both get the same --set DQNConfig overrides and evaluate every --eval-every upda
 held-out starts (100 greedy episodes, the paper's protocol). Printed: a table and, per env, the ratio
 up / train (< 1: the distributed system gets there sooner).
 
-What still differs, by design of the two systems: up's actors follow train's epsilon schedule by learner
-updates rather than env steps (--epsilon apex gives them the Ape-X per-actor epsilons 0.4 and 0.4^8), the
-learner enforces the replay ratio (32 = batch 32 / one update per env step, train's own), and up's
-evaluator runs beside training (its first round is on the initial weights), train's pauses it.
+Both systems explore alike: up's learner sends with its weights train's linear epsilon at the env steps it
+has taken in, and its actors act with it (--epsilon apex gives them the Ape-X per-actor epsilons instead).
+What still differs, by design of the two systems: the learner enforces the replay ratio (32 = batch 32 / one
+update per env step, train's own) instead of alternating, and up's evaluator runs beside training (its first
+round is on the initial weights) where train's pauses it.
+
+--seeds 0,1,2 runs every env and system once per seed (DQNConfig.seed; up also seeds its actors) and prints,
+per env, each seed's ratio, the medians and their ratio; a run that does not reach the level counts as slower
+than any that did. The plot (time_to_level.png) shows every run.
 
 --budget S caps each run: up gets --time-budget S, train is interrupted (SIGINT) after S seconds. A run that
 does not reach the level reports its best eval and the ratio becomes a bound or n/a.
 
     .venv/bin/python bench/time_to_level.py                          # 4 runs, tens of minutes on 2 cores
+    .venv/bin/python bench/time_to_level.py --seeds 0,1,2            # the distribution: hours on 2 cores
     .venv/bin/python bench/time_to_level.py --budget 60              # a smoke run of the plumbing
     .venv/bin/python bench/time_to_level.py --envs replay --set lr=3e-4 --eval-every 2500
 """
@@ -28,6 +34,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import os
 import signal
 import socket
@@ -51,6 +58,7 @@ PROGRESS_EVERY_S = 60.0
 class Outcome:
     env: str
     system: str
+    seed: int
     run_dir: str
     reached: bool
     time_s: float | None  # wall time to the level, by the system's own clock; None: not reached
@@ -106,8 +114,9 @@ def supervise(child: Child, deadline_s: float, on_deadline: int, progress) -> tu
     return time.monotonic() - t0, signalled
 
 
-def run_up(env: str, args, run_dir: Path, sets: list[str]) -> Outcome:
+def run_up(env: str, seed: int, args, run_dir: Path, sets: list[str]) -> Outcome:
     argv = facefind("up", "--rig", RIG, "--actors", str(args.actors), "--env", env, "--persons", args.persons,
+                    "--seed", str(seed),
                     "--until-success", str(args.level), "--no-record", "--dataset", str(args.dataset),
                     "--time-budget", str(args.budget), "--run-dir", str(run_dir), "--port", str(free_port()),
                     "--eval-every", str(args.eval_every), "--epsilon", args.epsilon, *sets)
@@ -116,14 +125,15 @@ def run_up(env: str, args, run_dir: Path, sets: list[str]) -> Outcome:
     wall, killed = supervise(child, args.budget + GRACE_S, signal.SIGTERM, lambda: last_line_with(log, "eval"))
     summary_path = run_dir / "summary.json"
     if not summary_path.exists():
-        return Outcome(env, "up", str(run_dir), False, None, wall,
+        return Outcome(env, "up", seed, str(run_dir), False, None, wall,
                        f"no summary.json (rc {child.proc.returncode}); log tail:\n{child.tail()}")
     summary = json.loads(summary_path.read_text())
     reached = summary["reason"].startswith("eval success")
     evals = [{"updates": e["iteration"], "success_rate": e["success_rate"], "wall_s": e.get("wall_s")}
              for e in summary["evals"]]
     reason = summary["reason"] + (" (killed by the bench after budget + grace)" if killed else "")
-    return Outcome(env, "up", str(run_dir), reached, summary["wall_s"] if reached else None, wall, reason, evals)
+    time_s = summary["wall_s"] if reached else None
+    return Outcome(env, "up", seed, str(run_dir), reached, time_s, wall, reason, evals)
 
 
 def train_evals(run_dir: Path) -> list[dict]:
@@ -139,9 +149,9 @@ def train_evals(run_dir: Path) -> list[dict]:
             for r in rows if r.get("kind") == "eval"]
 
 
-def run_train(env: str, args, run_dir: Path, sets: list[str]) -> Outcome:
+def run_train(env: str, seed: int, args, run_dir: Path, sets: list[str]) -> Outcome:
     argv = facefind("train", "--rig", RIG, "--env", env, "--persons", args.persons, "--dataset", str(args.dataset),
-                    "--until-success", str(args.level), "--run-dir", str(run_dir),
+                    "--until-success", str(args.level), "--run-dir", str(run_dir), "--set", f"seed={seed}",
                     "--set", f"eval_every_updates={args.eval_every}", *sets)
     log = run_dir.parent / f"{run_dir.name}.log"
     child = Child(f"train-{env}", argv, log)
@@ -163,7 +173,8 @@ def run_train(env: str, args, run_dir: Path, sets: list[str]) -> Outcome:
         reason = "total_env_steps done without reaching the level"
     else:
         reason = f"exited rc {rc}; log tail:\n{child.tail()}"
-    return Outcome(env, "train", str(run_dir), hit is not None, hit["wall_s"] if hit else None, wall, reason, evals)
+    time_s = hit["wall_s"] if hit else None
+    return Outcome(env, "train", seed, str(run_dir), hit is not None, time_s, wall, reason, evals)
 
 
 def ratio(up: Outcome | None, train: Outcome | None) -> str:
@@ -190,7 +201,7 @@ def seconds_per_1000_updates(o: Outcome) -> float | None:
 
 
 def print_table(outcomes: list[Outcome], level: float) -> None:
-    print(f"\n{'env':<7}{'system':<7}{'reached':>8}{f'time to {level:g} (s)':>18}{'process (s)':>12}"
+    print(f"\n{'env':<7}{'system':<7}{'seed':>5}{'reached':>8}{f'time to {level:g} (s)':>18}{'process (s)':>12}"
           f"{'s/1k upd':>9}{'evals':>6}  {'best success @ update':<24}reason")
     for o in outcomes:
         best = o.best()
@@ -198,8 +209,74 @@ def print_table(outcomes: list[Outcome], level: float) -> None:
         time_s = f"{o.time_s:.0f}" if o.time_s is not None else "-"
         rate = seconds_per_1000_updates(o)
         rate_s = f"{rate:.0f}" if rate is not None else "-"
-        print(f"{o.env:<7}{o.system:<7}{'yes' if o.reached else 'no':>8}{time_s:>18}{o.process_wall_s:>12.0f}"
-              f"{rate_s:>9}{len(o.evals):>6}  {best_s:<24}{o.reason}")
+        print(f"{o.env:<7}{o.system:<7}{o.seed:>5}{'yes' if o.reached else 'no':>8}{time_s:>18}"
+              f"{o.process_wall_s:>12.0f}{rate_s:>9}{len(o.evals):>6}  {best_s:<24}{o.reason}")
+
+
+def median_time(runs: list[Outcome]) -> tuple[float, bool] | None:
+    """Median time to the level over seeds, a run that never got there counted as slower than any that did
+    (at its process wall time). Returns (seconds, exact); exact is False when the median falls on such a
+    run, so the true median is at least that."""
+    if not runs:
+        return None
+    keyed = sorted((o.time_s if o.reached else math.inf, o.process_wall_s) for o in runs)
+    mid = keyed[(len(keyed) - 1) // 2 : len(keyed) // 2 + 1]  # one run (odd count) or the middle two
+    if any(t == math.inf for t, _ in mid):
+        return max(wall for _, wall in mid), False
+    return sum(t for t, _ in mid) / len(mid), True
+
+
+def summarize(outcomes: list[Outcome], envs: list[str], seeds: list[int]) -> list[str]:
+    """Per env: the per-seed ratios, how many seeds each system won, and the ratio of the medians."""
+    lines = []
+    for env in envs:
+        by = {(o.system, o.seed): o for o in outcomes if o.env == env}
+        for seed in seeds:
+            lines.append(f"ratio up/train, {env}, seed {seed}: {ratio(by.get(('up', seed)), by.get(('train', seed)))}")
+        pairs = [(by[("up", s)], by[("train", s)]) for s in seeds if ("up", s) in by and ("train", s) in by]
+        up_wins = sum(1 for u, t in pairs if u.reached and (not t.reached or u.time_s < t.time_s))
+        med = {sys_: median_time([o for (name, _), o in by.items() if name == sys_]) for sys_ in ("up", "train")}
+        if med["up"] and med["train"]:
+            (mu, eu), (mt, et) = med["up"], med["train"]
+            shown = {k: f"{v[0]:.0f} s" + ("" if v[1] else " (a bound: runs that did not reach it)")
+                     for k, v in med.items()}
+            r = f"{mu / mt:.2f}" + ("" if eu and et else " (bounded)")
+            lines.append(f"median over {len(pairs)} seeds, {env}: up {shown['up']}, train {shown['train']}; "
+                         f"ratio of medians up/train {r}; up faster in {up_wins} of {len(pairs)} seeds")
+    return lines
+
+
+def plot(outcomes: list[Outcome], envs: list[str], level: float, path: Path) -> None:
+    """One panel per env: each seed's time to the level for up and train (hollow: not reached, drawn at the
+    run's length), the median as a bar."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(envs), figsize=(5 * len(envs), 4), squeeze=False)
+    for ax, env in zip(axes[0], envs, strict=True):
+        for x, system in enumerate(("up", "train")):
+            runs = [o for o in outcomes if o.env == env and o.system == system]
+            color = "tab:blue" if system == "up" else "tab:orange"
+            for i, o in enumerate(runs):
+                t = o.time_s if o.reached else o.process_wall_s
+                dx = 0.08 * (i - (len(runs) - 1) / 2)
+                ax.scatter(x + dx, t, color=color if o.reached else "none",
+                           edgecolors=color, s=40, zorder=3)
+                ax.annotate(f"s{o.seed}", (x + dx + 0.03, t), fontsize=7)
+            med = median_time(runs)
+            if med:
+                ax.hlines(med[0], x - 0.3, x + 0.3, color=color, lw=2, linestyles="-" if med[1] else ":")
+        ax.set_xticks([0, 1], ["facefind up\n(2 actors)", "facefind train"])
+        ax.set_xlim(-0.6, 1.6)
+        ax.set_ylim(bottom=0)
+        ax.set_ylabel(f"wall s to eval success >= {level:g}")
+        ax.set_title(f"{'live sim' if env == 'sim' else 'replay'} (arm, bar: median)")
+        ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def main() -> int:
@@ -217,14 +294,24 @@ def main() -> int:
                    help="capture (default: the `facefind capture --rig arm --persons P` one)")
     p.add_argument("--eval-every", type=int, default=5000, help="updates between evals (both systems)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="DQNConfig override (both)")
+    p.add_argument("--seeds", default="0", help="comma list: each seed runs every env and system (DQNConfig.seed; "
+                   "up also seeds its actors)")
     p.add_argument("--out", type=Path, default=None, help="runs land here (default runs/ttl-<time>)")
     args = p.parse_args()
+    try:
+        seeds = [int(x) for x in args.seeds.split(",") if x.strip()]
+    except ValueError:
+        p.error(f"--seeds takes a comma list of integers, got {args.seeds!r}")
+    if not seeds or len(set(seeds)) != len(seeds):
+        p.error("--seeds needs at least one seed and no repeats")
     envs = [e for e in args.envs.split(",") if e]
     systems = [s for s in args.systems.split(",") if s]
     if not set(envs) <= {"sim", "replay"} or not set(systems) <= {"up", "train"}:
         p.error("--envs takes sim,replay and --systems up,train")
     if any(s.startswith("eval_every_updates=") for s in args.set):
         p.error("use --eval-every (it sets both systems' eval period)")
+    if any(s.startswith("seed=") for s in args.set):
+        p.error("use --seeds (it seeds both systems)")
     os.chdir(REPO)  # the services run as `python -m services.<name>` from the repository root
     args.dataset = (args.dataset or CaptureSpec(rig=RIG, persons=parse_persons(args.persons)).default_path()).resolve()
     if not args.dataset.exists():
@@ -237,20 +324,24 @@ def main() -> int:
           "load average {:.1f} {:.1f} {:.1f}".format(*os.getloadavg()), flush=True)
 
     outcomes: list[Outcome] = []
-    for env in envs:
-        for system in systems:
-            run_dir = out / f"{env}-{system}"
-            print(f"  {system} --env {env} -> {run_dir}", flush=True)
-            runner = run_up if system == "up" else run_train
-            outcome = runner(env, args, run_dir, sets)
-            outcomes.append(outcome)
-            print(f"    done in {outcome.process_wall_s:.0f} s: {outcome.reason}", flush=True)
-            (out / "results.json").write_text(json.dumps([asdict(o) for o in outcomes], indent=2))
+    # Seed-major, so that a drift of the machine over the hours touches both systems of a seed alike.
+    for seed in seeds:
+        for env in envs:
+            for system in systems:
+                run_dir = out / (f"{env}-{system}" if seeds == [0] else f"{env}-{system}-s{seed}")
+                print(f"  seed {seed}: {system} --env {env} -> {run_dir}", flush=True)
+                runner = run_up if system == "up" else run_train
+                outcome = runner(env, seed, args, run_dir, sets)
+                outcomes.append(outcome)
+                print(f"    done in {outcome.process_wall_s:.0f} s: {outcome.reason}", flush=True)
+                (out / "results.json").write_text(json.dumps([asdict(o) for o in outcomes], indent=2))
 
     print_table(outcomes, args.level)
-    for env in envs:
-        pick = {o.system: o for o in outcomes if o.env == env}
-        print(f"ratio up/train, {env}: {ratio(pick.get('up'), pick.get('train'))}")
+    lines = summarize(outcomes, envs, seeds)
+    print("\n".join(lines))
+    (out / "summary.txt").write_text("\n".join(lines) + "\n")
+    plot(outcomes, envs, args.level, out / "time_to_level.png")
+    print(f"plot: {out / 'time_to_level.png'}")
     print("load average at end: {:.1f} {:.1f} {:.1f}".format(*os.getloadavg()))
     return 0
 

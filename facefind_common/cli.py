@@ -57,7 +57,7 @@ def _up(args) -> int:
                    persons=args.persons, eval_persons=args.eval_persons, port=args.port, run_dir=args.run_dir,
                    until_success=args.until_success, time_budget=args.time_budget, record=not args.no_record,
                    bridge=not args.no_bridge, learner_args=[x for s in (args.set or []) for x in ("--set", s)],
-                   dataset=args.dataset, eval_every=args.eval_every, epsilon=args.epsilon)
+                   dataset=args.dataset, eval_every=args.eval_every, epsilon=args.epsilon, seed=args.seed)
     return run(cfg)
 
 
@@ -125,6 +125,8 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("--epsilon", default="linear",
                    help="actors' exploration: linear (facefind train's schedule over learner updates, the default), "
                         "apex (the Ape-X extension: per-actor eps_i = 0.4^(1+7i/(N-1))) or a fixed number")
+    u.add_argument("--seed", type=int, default=None,
+                   help="seeds the learner (DQNConfig.seed) and the actors (each adds its index); default 0")
     u.set_defaults(func=_up)
 
     for name in SERVICES:

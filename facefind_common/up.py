@@ -38,6 +38,7 @@ class UpConfig:
     eval_every: int = 5000
     dataset: Path | None = None  # a capture to use instead of rendering the default one
     epsilon: str = "linear"  # actors: linear (train's schedule) | apex (Ape-X per-actor, an extension) | a number
+    seed: int | None = None  # the learner's DQNConfig.seed and the actors' --seed (None: their defaults, 0)
 
 
 def _actor_envs(cfg: UpConfig) -> list[str]:
@@ -56,11 +57,13 @@ def commands(cfg: UpConfig, run_dir: Path, dataset: Path | None = None) -> dict[
     out = {"router": service_argv("facefind_common.bus", "router", "--listen", endpoint)}
     if cfg.record:
         out["recorder"] = service_argv("services.recorder", *rig, *c, "--out", str(run_dir / "recording"))
-    out["learner"] = service_argv("services.learner", *rig, *c, "--run-dir", str(run_dir), *cfg.learner_args)
+    seed = [] if cfg.seed is None else ["--set", f"seed={cfg.seed}"]
+    out["learner"] = service_argv("services.learner", *rig, *c, "--run-dir", str(run_dir), *seed, *cfg.learner_args)
     for i, env in enumerate(_actor_envs(cfg)):
         out[f"actor-{i}"] = service_argv("services.actor", *rig, *c, "--env", env, "--persons", cfg.persons,
                                          *(data if env == "replay" else []),
                                          "--index", str(i), "--n-actors", str(cfg.actors),
+                                         *([] if cfg.seed is None else ["--seed", str(cfg.seed)]),
                                          *(["--epsilon", cfg.epsilon] if cfg.epsilon != "linear" else []))
     out["evaluator"] = service_argv("services.actor", *rig, *c, "--evaluate", "--persons", cfg.persons, *data,
                                     "--eval-every", str(cfg.eval_every),

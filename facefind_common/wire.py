@@ -582,6 +582,7 @@ class Weights(Message):
         "arch": _Str(128, _ARCH_PATTERN),
         "dtype": _Str(choices=tuple(_SAFETENSORS_DTYPES)),
         "tensors": _Bytes(),
+        "epsilon": _Float(0.0, 1.0, optional=True),
     }
 
     version: int
@@ -589,13 +590,17 @@ class Weights(Message):
     arch: str  # arch_fingerprint() of the network: an actor refuses weights for another architecture
     dtype: str  # "float32" | "float16"; every tensor has it
     tensors: bytes  # safetensors
+    # The learner's exploration schedule at this version (DQNConfig's linear epsilon at the env steps it has
+    # taken in): what an actor on the linear schedule acts with, so that the distributed system explores as
+    # `facefind train` does, --set eps_* overrides included. None: the actor falls back to the defaults.
+    epsilon: float | None = None
 
     def _check(self) -> None:
         _check_safetensors(self.tensors, self.dtype)
 
     @classmethod
     def from_state_dict(cls, state_dict: Mapping[str, Any], *, version: int, run: str,
-                        dtype: str = "float32", arch: str | None = None) -> Weights:
+                        dtype: str = "float32", arch: str | None = None, epsilon: float | None = None) -> Weights:
         """Pack a torch state_dict (floating tensors only), cast to `dtype`, as safetensors."""
         import torch
         from safetensors.torch import save
@@ -609,7 +614,7 @@ class Weights(Message):
                 raise WireError("bad_weights", f"tensor {name} is {t.dtype}, only floating tensors travel")
             tensors[name] = t.detach().to(device="cpu", dtype=target).contiguous()
         return cls(version=version, run=run, arch=arch or arch_fingerprint(state_dict), dtype=dtype,
-                   tensors=save(tensors))
+                   tensors=save(tensors), epsilon=epsilon)
 
     def state_dict(self) -> dict[str, Any]:
         """The tensors as torch CPU tensors of `dtype` (load_state_dict casts them into the module)."""

@@ -44,3 +44,20 @@ def test_up_passes_the_exploration_choice_to_actors_only(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "facefind_common.cli", "up", "--epsilon", "1.5"],
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "--epsilon must be" in bad.stderr
+
+
+def test_up_seed_reaches_the_learner_and_every_actor(tmp_path):
+    """`facefind up --seed 3` seeds the learner's network and replay sampling and each actor's episodes
+    (bench/time_to_level.py runs several seeds of both systems); an explicit `--set seed=...` still wins
+    for the learner, as it comes later on its command line."""
+    from facefind_common.up import UpConfig, commands
+    from services.actor.actor import parse_args as actor_args
+    from services.learner.learner import parse_args as learner_args
+
+    cmds = commands(UpConfig(rig="arm", env="sim", seed=3), tmp_path)
+    assert learner_args(cmds["learner"][3:]).dqn.seed == 3
+    actors = [actor_args(argv[3:])[0] for name, argv in cmds.items() if name.startswith("actor-")]
+    assert [(a.seed, a.index) for a in actors] == [(3, 0), (3, 1)]
+    assert learner_args(commands(UpConfig(rig="arm"), tmp_path)["learner"][3:]).dqn.seed == 0  # unseeded: default
+    pinned = commands(UpConfig(rig="arm", seed=3, learner_args=["--set", "seed=5"]), tmp_path)
+    assert learner_args(pinned["learner"][3:]).dqn.seed == 5

@@ -186,6 +186,16 @@ def test_weights_refuses_nan_and_integer_tensors():
         Weights.from_state_dict({"steps": torch.zeros(3, dtype=torch.int64)}, version=1, run="r")
 
 
+def test_weights_epsilon_is_optional_and_bounded():
+    """The learner's schedule epsilon travels when set, is absent (None) otherwise, and must lie in [0, 1]."""
+    sd = small_net().state_dict()
+    assert decode(Weights.from_state_dict(sd, version=1, run="r").encode()).epsilon is None
+    assert decode(Weights.from_state_dict(sd, version=1, run="r", epsilon=0.25).encode()).epsilon == 0.25
+    for bad, code in ((1.5, "out_of_range"), (float("nan"), "non_finite"), (-0.1, "out_of_range")):
+        with pytest.raises(WireError, match=code):
+            decode(Weights.from_state_dict(sd, version=1, run="r", epsilon=bad).encode())
+
+
 def test_arch_fingerprint_depends_on_layout_only():
     a, b = small_net().state_dict(), small_net().state_dict()
     b["0.bias"] += 1

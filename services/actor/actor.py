@@ -43,12 +43,9 @@ class ActorConfig:
     mode: str = "client"
     index: int = 0  # this actor's index among n_actors (Ape-X epsilon)
     n_actors: int = 1
-    # linear: facefind train's schedule over the learner's updates (the paper's single schedule, the default);
-    # apex: the Ape-X per-actor epsilon, an extension like the DQN ones (off by default); or a fixed float
+    # linear: facefind train's schedule, as the learner's weights carry it (the paper's single schedule, the
+    # default); apex: the Ape-X per-actor epsilon, an extension like the DQN ones (off by default); or a float
     epsilon: str = "linear"
-    # linear: decay over the learner's first updates (weights versions); 10k = facefind train's 12k env steps
-    # less the 2k collected before the first update
-    eps_decay_updates: int = 10_000
     segment_len: int = 20  # publish every k steps at most; episodes are <= 20 steps, so one per episode
     buffer_segments: int = 2_000  # bounded buffer while the learner is away (drop oldest)
     stats_every_s: float = 2.0
@@ -89,6 +86,7 @@ class Policy:
         self.arch = wire.arch_fingerprint(self.net.state_dict())  # what Weights.from_state_dict stamps
         self.version = wire.NO_WEIGHTS
         self.run: str | None = None
+        self.schedule_epsilon: float | None = None  # the linear epsilon the learner's weights carry
         self.refused = 0
 
     def load(self, weights: wire.Weights) -> bool:
@@ -99,7 +97,7 @@ class Policy:
             self.net = QNetwork(dueling=self.HEADS[weights.arch]).eval()
             self.arch = weights.arch
         self.net.load_state_dict(weights.state_dict())
-        self.version, self.run = weights.version, weights.run
+        self.version, self.run, self.schedule_epsilon = weights.version, weights.run, weights.epsilon
         return True
 
     def load_file(self, path: str) -> None:
@@ -119,11 +117,18 @@ class Policy:
         return self.q_values(obs).argmax(axis=1)
 
 
-def epsilon_for(cfg: ActorConfig, version: int) -> float:
+def epsilon_for(cfg: ActorConfig, policy: Policy) -> float:
     if cfg.epsilon == "apex":
         return apex_epsilon(cfg.index, cfg.n_actors) if cfg.n_actors > 1 else 0.4
     if cfg.epsilon == "linear":
-        return linear_epsilon(max(version, 0), DQNConfig(eps_decay_steps=cfg.eps_decay_updates))
+        if policy.schedule_epsilon is not None:
+            return policy.schedule_epsilon  # the learner's: linear in the env steps it has taken in
+        # Weights from a file, or none yet: the default schedule at the env steps that `version` updates stand
+        # for in facefind train (learning_starts, then one update per update_every steps).
+        d = DQNConfig()
+        if policy.version == wire.NO_WEIGHTS:
+            return d.eps_start
+        return linear_epsilon(policy.version * d.update_every + d.learning_starts, d)
     return float(cfg.epsilon)
 
 
@@ -217,7 +222,7 @@ class Actor:
 
     def stats(self, rate: float) -> dict:
         return {"env_steps": self.env_steps, "episodes": self.episodes, "env_steps_per_s": rate,
-                "epsilon": epsilon_for(self.cfg, self.policy.version), "weights_version": self.policy.version,
+                "epsilon": epsilon_for(self.cfg, self.policy), "weights_version": self.policy.version,
                 "weights_run": self.policy.run or "",
                 "weight_swaps": self.weight_swaps, "buffered_segments": len(self.buffer),
                 "dropped_segments": self.dropped_segments, "published_segments": self.published_segments,
@@ -271,7 +276,7 @@ class Actor:
                 self.stop.wait(0.005)
                 self.throttled_s += time.monotonic() - t
                 continue
-            eps = epsilon_for(cfg, self.policy.version)
+            eps = epsilon_for(cfg, self.policy)
             if self.rng.random() < eps:
                 action = int(self.rng.integers(8))
             else:

@@ -32,7 +32,7 @@ import torch
 
 from facefind_common import bus, wire
 from facefind_common import checkpoint as ckpt
-from facefind_common.dqn import DQNConfig, DQNLearner, make_replay, priority_beta
+from facefind_common.dqn import DQNConfig, DQNLearner, linear_epsilon, make_replay, priority_beta
 from facefind_common.replay import Segment, SegmentError
 
 
@@ -152,8 +152,11 @@ class Learner:
             self.save()
 
     def publish_weights(self) -> None:
+        # The actors' epsilon, as facefind train's: linear in the env steps taken in (all actors, all incarnations).
+        eps = linear_epsilon(self.counters["env_steps"], self.cfg.dqn)
         self.weights_pub.publish(wire.Weights.from_state_dict(
-            self.dqn.online.state_dict(), version=self.dqn.updates, run=self.run_id, dtype=self.cfg.weights_dtype))
+            self.dqn.online.state_dict(), version=self.dqn.updates, run=self.run_id, dtype=self.cfg.weights_dtype,
+            epsilon=eps))
 
     def save(self) -> None:
         ckpt.save(self.cfg.run_dir / "checkpoint", self.dqn, self.cfg.dqn.to_dict(), self.counters, self.rng)

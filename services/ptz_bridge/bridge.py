@@ -411,7 +411,7 @@ class Bridge(Actor):
 
     # -- acting ------------------------------------------------------------------------------------------------
     def choose_epsilon_greedy(self, obs: Observation) -> tuple[int, int]:
-        eps = epsilon_for(self.cfg, self.policy.version)
+        eps = epsilon_for(self.cfg, self.policy)
         if self.rng.random() < eps:
             return int(self.rng.integers(8)), self.policy.version
         return int(self.policy.act(obs.state[None])[0]), self.policy.version
@@ -471,7 +471,7 @@ class Bridge(Actor):
             self.pub_episodes.put(wire.EpisodeStats(
                 rig=self.cfg.rig, actor=self.cfg.actor_id, episode=self.episode_id, steps=len(ep.steps),
                 episode_return=ep.episode_return, success=ep.outcome == "success",
-                epsilon=epsilon_for(self.cfg, self.policy.version), weights_version=self.policy.version,
+                epsilon=epsilon_for(self.cfg, self.policy), weights_version=self.policy.version,
                 start_pose=ep.start.pose, env_steps_per_s=len(ep.steps) / max(ep.wall_s, 1e-9),
                 real=True).encode())
         self.episode_id += 1

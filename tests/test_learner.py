@@ -1,0 +1,59 @@
+"""The learner in-process on a loopback session: what its weights tell the actors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from netutil import free_port
+
+from facefind_common import bus, wire
+from facefind_common.dqn import DQNConfig, linear_epsilon
+from services.actor.actor import ActorConfig, Policy, epsilon_for
+from services.learner.learner import Learner, LearnerConfig
+
+pytestmark = pytest.mark.timeout(60)
+
+
+def segment(t: int, seed: int) -> wire.Transitions:
+    rng = np.random.default_rng(seed)
+    return wire.Transitions(
+        rig="arm", actor="actor-0", episode=seed, frames=rng.integers(0, 256, (t + 1, 84, 84), dtype=np.uint8),
+        actions=rng.integers(0, 8, t, dtype=np.uint8), rewards=np.full(t, -0.05, np.float32),
+        terminated=np.zeros(t, bool), truncated=np.r_[np.zeros(t - 1, bool), True],
+        weights_version=np.zeros(t, np.int64))
+
+
+def test_weights_carry_the_learners_epsilon_and_linear_actors_follow_it(tmp_path):
+    """A linear-schedule actor explores as facefind train does: by the env steps the learner has taken in,
+    with the learner's own --set eps_* values (which the actors never see)."""
+    dqn = DQNConfig(eps_start=0.9, eps_end=0.2, eps_decay_steps=100)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with bus.open_session("router", listen=[endpoint]) as router, \
+            bus.open_session("client", connect=[endpoint]) as actor_side:
+        learner = Learner(LearnerConfig(rig="arm", run_dir=tmp_path / "run", dqn=dqn), router)
+        try:
+            policy, linear, fixed = Policy(), ActorConfig(rig="arm"), ActorConfig(rig="arm", epsilon="0.3")
+            assert epsilon_for(linear, policy) == DQNConfig().eps_start  # no weights yet: the default start
+            seen = []
+            for seed in range(4):
+                learner.ingest(segment(20, seed))  # 20 env steps each
+                learner.publish_weights()
+                weights = bus.fetch_latest_weights(actor_side, "arm", timeout=5)
+                assert weights is not None and policy.load(weights)
+                seen.append(epsilon_for(linear, policy))
+                assert epsilon_for(fixed, policy) == 0.3  # a fixed epsilon ignores the schedule
+        finally:
+            learner.close()
+    assert seen == pytest.approx([linear_epsilon(20 * (i + 1), dqn) for i in range(4)])
+    assert seen[0] > seen[-1] >= dqn.eps_end
+
+
+def test_weights_without_a_schedule_fall_back_to_trains_default_by_version():
+    """Weights from a file (--weights) carry no epsilon: the default schedule at the env steps that many
+    updates stand for in facefind train (learning_starts first, then one update per step)."""
+    from facefind_common.network import QNetwork
+
+    d = DQNConfig()
+    policy = Policy()
+    assert policy.load(wire.Weights.from_state_dict(QNetwork().state_dict(), version=3000, run="file"))
+    assert epsilon_for(ActorConfig(rig="arm"), policy) == pytest.approx(linear_epsilon(3000 + d.learning_starts, d))
