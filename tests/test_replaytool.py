@@ -261,7 +261,8 @@ def test_train_without_a_learner_fails_clearly(router, recording):
 
 def test_train_with_a_real_learner(recording, tmp_path):
     """--train --run-dir: its own router and services.learner; the learner gets every step and trains at
-    the replay ratio (32 samples per transition / batch 32 = one update per step), then checkpoints."""
+    the replay ratio (32 samples per transition / batch 32 = one update per step past the learning_starts
+    warm-up), then checkpoints."""
     path = tmp_path / "exp"
     with McapLogWriter(path, wire.SCHEMAS) as w:
         for i in range(10):
@@ -271,7 +272,7 @@ def test_train_with_a_real_learner(recording, tmp_path):
     rc, text = run_cli("replay", str(tmp_path / "exp-0000.mcap"), "--train", "--run-dir", str(run_dir),
                        "--set", "learning_starts=50", "--set", "replay_size=1000")
     assert rc == 0, text
-    assert "100 steps sent, learner inserted 100, updates 100," in text
+    assert "100 steps sent, learner inserted 100, updates 50," in text  # the first 50 are warm-up
     assert (run_dir / "checkpoint").exists()
 
 

@@ -8,7 +8,8 @@ Learner away: Zenoh drops a put that no subscriber wants, so the actor watches t
 token and, while it is absent, keeps its segments in a bounded buffer that DROPS THE OLDEST (counted as
 `dropped_segments`); the buffer is flushed when the learner is back. The one pause: before it has heard
 from any learner (start-up), an actor produces at most its share of a default learning_starts (2000 / N)
-and waits; after that it follows the learner's `wanted_transitions` credit.
+and waits; after that it follows the learner's `wanted_transitions` credit, less what it has stepped and not
+yet shipped (the learner's `inserted` cannot count that).
 
 The same loop runs as the evaluator (`--evaluate`): greedy, on the held-out starts, the paper's protocol
 every `eval_every` weights versions, publishing EvalResult instead of transitions.
@@ -159,6 +160,8 @@ class Actor:
         self.throttled_s = 0.0
         self.stop = threading.Event()
         self.buffer: deque[bytes] = deque(maxlen=cfg.buffer_segments)
+        self.buffer_steps: deque[int] = deque(maxlen=cfg.buffer_segments)  # steps of each buffered segment
+        self.unshipped_steps = 0  # stepped but not yet on the wire: the open segment and the buffer
         self.rng = np.random.default_rng(cfg.seed + 7919 * cfg.index)
         self.env_steps = 0
         self.episodes = 0
@@ -194,17 +197,22 @@ class Actor:
     def learner_present(self) -> bool:
         return "learner" in self.members.live
 
-    def ship(self, payload: bytes) -> None:
-        if self.learner_present():
-            while self.buffer:
-                self.pub_transitions.put(self.buffer.popleft())
-                self.published_segments += 1
-            self.pub_transitions.put(payload)
+    def ship(self, payload: bytes, n_steps: int) -> None:
+        """Queue one segment of n_steps transitions; it goes out now if a learner is there."""
+        if len(self.buffer) == self.buffer.maxlen:
+            self.dropped_segments += 1  # learner away too long: the oldest goes (append drops it)
+            self.unshipped_steps -= self.buffer_steps[0]
+        self.buffer.append(payload)
+        self.buffer_steps.append(n_steps)
+        self.flush()
+
+    def flush(self) -> None:
+        if not self.learner_present():
+            return
+        while self.buffer:
+            self.pub_transitions.put(self.buffer.popleft())
+            self.unshipped_steps -= self.buffer_steps.popleft()
             self.published_segments += 1
-        else:
-            if len(self.buffer) == self.buffer.maxlen:
-                self.dropped_segments += 1
-            self.buffer.append(payload)
 
     def segment_message(self, seg, episode: int, first_step: int, poses, faces=None) -> bytes:
         """`faces`: the env's normalised face box (or None) per frame, sent when the env reports them."""
@@ -236,7 +244,9 @@ class Actor:
             v = msg.values
             if "wanted_transitions" in v and "inserted" in v:
                 share = max(1, int(v.get("actors_live", 1)) or 1)
-                self.credit = (float(v["wanted_transitions"]) - float(v["inserted"])) / share
+                # What this actor stepped and has not shipped is not in `inserted` yet: without this, each
+                # Stats that arrived before our buffer or open segment did would grant the same credit again.
+                self.credit = (float(v["wanted_transitions"]) - float(v["inserted"])) / share - self.unshipped_steps
                 self.steps_since_credit = 0
         if self.credit is None:
             # No word from a learner yet (start-up: it is still importing torch). Produce no more than its
@@ -271,6 +281,8 @@ class Actor:
                 rate = (self.env_steps - steps_at_stats) / (now - last_stats)
                 self.pub_stats.put(wire.Stats(component=cfg.actor_id, values=self.stats(rate)).encode())
                 last_stats, steps_at_stats = now, self.env_steps
+            if self.buffer:
+                self.flush()  # the learner is back (or has just come up): send what waited for it
             if self.throttled():
                 t = time.monotonic()
                 self.stop.wait(0.005)
@@ -284,6 +296,7 @@ class Actor:
             obs, reward, terminated, truncated, info = self.env.step(action)
             self.env_steps += 1
             self.steps_since_credit += 1
+            self.unshipped_steps += 1
             t_in_episode += 1
             ep_return += float(reward)
             poses.append(info.get("pose", ()))
@@ -291,7 +304,7 @@ class Actor:
             seg = builder.step(action, reward, obs, terminated, truncated, weights_version=self.policy.version)
             if seg is not None:
                 self.ship(self.segment_message(seg, self.episodes, first_step, poses,
-                                               faces if has_faces else None))
+                                               faces if has_faces else None), len(seg.actions))
                 first_step, poses, faces = t_in_episode, poses[-1:], faces[-1:]
             if terminated or truncated:
                 self.pub_episodes.put(wire.EpisodeStats(

@@ -6,10 +6,13 @@ Zenoh BLOCK put ever waits near its 5 s limit:
   drain the inbox -> replay;  while the replay ratio allows: sample, update;  every K updates publish the
   weights;  every N updates and on SIGTERM checkpoint;  every second publish Stats (with the ingest credit).
 
-Replay ratio = samples drawn / transitions inserted (batch 32, one update per env step = 32, the
-single-process default), enforced here so that learning does not change with the number of actors. The
-learner also publishes `wanted_transitions`, the inserts it can use; actors throttle to their share, so on
-a shared machine they do not burn the cores the learner needs (with a live sim they never catch up anyway).
+Replay ratio = samples drawn / transitions inserted after the first learning_starts (batch 32, one update
+per env step = 32, the single-process default), enforced here so that learning does not change with the
+number of actors: at update u the replay holds learning_starts + u transitions, as in `facefind train` (the
+first learning_starts are warm-up and earn no updates; a learner that let them do would run its first 2000
+updates on the random warm-up data alone). The learner also publishes `wanted_transitions`, the inserts it
+can use; actors throttle to their share, so on a shared machine they do not burn the cores the learner
+needs (with a live sim they never catch up anyway).
 
 Weights version = the update count; it continues across restarts. Each restart is a new incarnation of
 the run id (`<run>.<n>`), so actors holding a newer version from before a crash still take the resumed
@@ -128,16 +131,20 @@ class Learner:
 
     # -- learning ----------------------------------------------------------------------------------------------
     def update_budget(self) -> int:
-        """Updates allowed now by the replay ratio (this incarnation's inserts)."""
+        """Updates allowed now by the replay ratio (this incarnation's inserts past the warm-up)."""
         if len(self.replay) < self.cfg.dqn.learning_starts:
             return 0
-        return int(self.inserted * self.cfg.replay_ratio / self.cfg.dqn.batch_size) - self.updates_here
+        return int(self.earning_inserts() * self.cfg.replay_ratio / self.cfg.dqn.batch_size) - self.updates_here
+
+    def earning_inserts(self) -> int:
+        """Inserts past this incarnation's warm-up (a restarted learner refills its replay first)."""
+        return max(0, self.inserted - self.cfg.dqn.learning_starts)
 
     def wanted_transitions(self) -> int:
-        """Inserts this learner can use in the next second or so: the actors' throttle."""
+        """Inserts this learner can use in the next few seconds: the actors' throttle."""
         lookahead = self.cfg.publish_every * 4
-        return max(self.cfg.dqn.learning_starts,
-                   int((self.updates_here + lookahead) * self.cfg.dqn.batch_size / self.cfg.replay_ratio))
+        return self.cfg.dqn.learning_starts + int((self.updates_here + lookahead) * self.cfg.dqn.batch_size
+                                                  / self.cfg.replay_ratio)
 
     def update(self) -> None:
         cfg = self.cfg.dqn
@@ -167,7 +174,7 @@ class Learner:
         values = {
             "updates": self.dqn.updates, "updates_per_s": updates / dt, "ingest_per_s": ingested / dt,
             "replay_size": len(self.replay), "replay_bytes": self.replay.nbytes,
-            "replay_ratio": sampled / self.inserted if self.inserted else 0.0,
+            "replay_ratio": sampled / self.earning_inserts() if self.earning_inserts() else 0.0,
             "replay_ratio_target": self.cfg.replay_ratio, "env_steps": self.counters["env_steps"],
             "episodes": self.counters["episodes"], "wanted_transitions": self.wanted_transitions(),
             "inserted": self.inserted, "staleness": float(np.mean(self.staleness)) if self.staleness else 0.0,

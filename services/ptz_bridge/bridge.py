@@ -460,8 +460,9 @@ class Bridge(Actor):
                 if seg is None and i == len(ep.steps) - 1:
                     seg = builder.flush()  # an aborted episode: the verified part, without done flags
                 if seg is not None:
+                    self.unshipped_steps += len(seg.actions)
                     self.ship(self.transitions_message(seg, first, arrays["poses"][first:i + 2],
-                                                       arrays["faces"][first:i + 2]))
+                                                       arrays["faces"][first:i + 2]), len(seg.actions))
                     first = i + 1
         if ep.aborted:
             self.aborted[ep.reason] += 1
