@@ -61,7 +61,7 @@ services:
   evaluator:
     <<: *facefind
     command: ["python", "-m", "services.actor", "--rig", "ptz", "--connect", "tcp/router:7447",
-              "--evaluate", "--dataset", "/data/ptz-p0.mcap"]
+              "--evaluate", "--dataset", "/data/ptz-p0.mcap", "--best-dir", "/runs/ptz/checkpoint/best"]
 
   recorder:
     <<: *facefind

@@ -25,6 +25,8 @@ does not reach the level reports its best eval and the ratio becomes a bound or 
 
     .venv/bin/python bench/time_to_level.py                          # 4 runs, tens of minutes on 2 cores
     .venv/bin/python bench/time_to_level.py --seeds 0,1,2            # the distribution: hours on 2 cores
+    .venv/bin/python bench/time_to_level.py --seeds 3,4 --out runs/ttl-more && \
+        .venv/bin/python bench/time_to_level.py --summarize runs/ttl-seeds runs/ttl-more --out runs/ttl-all
     .venv/bin/python bench/time_to_level.py --budget 60              # a smoke run of the plumbing
     .venv/bin/python bench/time_to_level.py --envs replay --set lr=3e-4 --eval-every 2500
 """
@@ -279,6 +281,35 @@ def plot(outcomes: list[Outcome], envs: list[str], level: float, path: Path) -> 
     plt.close(fig)
 
 
+def summarize_existing(dirs: list[Path], out: Path, level: float) -> int:
+    outcomes = []
+    for d in dirs:
+        path = d / "results.json"
+        if not path.is_file():
+            print(f"time_to_level: no results.json in {d}", file=sys.stderr)
+            return 2
+        outcomes += [Outcome(**o) for o in json.loads(path.read_text())]
+    keys = [(o.env, o.system, o.seed) for o in outcomes]
+    if len(set(keys)) != len(keys):
+        print("time_to_level: the same env, system and seed appear twice; pool invocations of different seeds",
+              file=sys.stderr)
+        return 2
+    envs = [e for e in ("sim", "replay") if any(o.env == e for o in outcomes)]
+    seeds = sorted({o.seed for o in outcomes})
+    report(outcomes, envs, seeds, level, out)
+    return 0
+
+
+def report(outcomes: list[Outcome], envs: list[str], seeds: list[int], level: float, out: Path) -> None:
+    print_table(outcomes, level)
+    lines = summarize(outcomes, envs, seeds)
+    print("\n".join(lines))
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "summary.txt").write_text("\n".join(lines) + "\n")
+    plot(outcomes, envs, level, out / "time_to_level.png")
+    print(f"plot: {out / 'time_to_level.png'}")
+
+
 def main() -> int:
     from facefind_common.capture import CaptureSpec, parse_persons
 
@@ -297,7 +328,12 @@ def main() -> int:
     p.add_argument("--seeds", default="0", help="comma list: each seed runs every env and system (DQNConfig.seed; "
                    "up also seeds its actors)")
     p.add_argument("--out", type=Path, default=None, help="runs land here (default runs/ttl-<time>)")
+    p.add_argument("--summarize", type=Path, nargs="+", default=None, metavar="DIR",
+                   help="run nothing: pool the results.json of earlier invocations (e.g. more seeds run later) "
+                        "and print and plot them together, into --out (default: the first DIR)")
     args = p.parse_args()
+    if args.summarize:
+        return summarize_existing(args.summarize, args.out or args.summarize[0], args.level)
     try:
         seeds = [int(x) for x in args.seeds.split(",") if x.strip()]
     except ValueError:
@@ -336,12 +372,7 @@ def main() -> int:
                 print(f"    done in {outcome.process_wall_s:.0f} s: {outcome.reason}", flush=True)
                 (out / "results.json").write_text(json.dumps([asdict(o) for o in outcomes], indent=2))
 
-    print_table(outcomes, args.level)
-    lines = summarize(outcomes, envs, seeds)
-    print("\n".join(lines))
-    (out / "summary.txt").write_text("\n".join(lines) + "\n")
-    plot(outcomes, envs, args.level, out / "time_to_level.png")
-    print(f"plot: {out / 'time_to_level.png'}")
+    report(outcomes, envs, seeds, args.level, out)
     print("load average at end: {:.1f} {:.1f} {:.1f}".format(*os.getloadavg()))
     return 0
 

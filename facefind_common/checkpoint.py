@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import random
 import struct
@@ -90,6 +91,34 @@ def save(directory: str | Path, learner, config: dict, counters: dict, rng: np.r
     return path
 
 
+def save_online(directory: str | Path, net: torch.nn.Module, updates: int, counters: dict) -> Path:
+    """Write only the online network (what the evaluator holds) to <directory>/checkpoint, in the checkpoint
+    format so that `online_weights` and --weights read it; `load` refuses it (no optimiser to resume)."""
+    path = checkpoint_path(directory)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tensors = {f"online/{k}": v.detach().cpu().contiguous().clone() for k, v in net.state_dict().items()}
+    meta = {"fingerprint": fingerprint(net), "weights_only": True, "counters": {**counters, "updates": updates},
+            "tensor_sha256": _digest(tensors)}
+    tmp = path.with_suffix(".tmp")
+    safetensors.torch.save_file(tensors, str(tmp), metadata={"format": FORMAT, "meta": json.dumps(meta)})
+    os.replace(tmp, path)
+    return path
+
+
+def eval_key(result: dict) -> tuple[float, float]:
+    """How a `best` checkpoint is chosen: success rate, then fewer average steps (NaN: never best)."""
+    return float(result.get("success_rate", math.nan)), -float(result.get("avg_steps", math.nan))
+
+
+def best_key(directory: str | Path) -> tuple[float, float] | None:
+    """eval_key of the evaluation a <directory> best checkpoint was kept for; None when there is none."""
+    path = checkpoint_path(directory)
+    if not path.is_file():
+        return None
+    kept = read(path)[1].get("counters", {}).get("eval", {})
+    return float(kept.get("success_rate", -1.0)), -float(kept.get("avg_steps", math.inf))
+
+
 def read(path: str | Path) -> tuple[dict[str, torch.Tensor], dict]:
     """(tensors, meta) of a checkpoint file, or CheckpointError if it is missing, corrupt or foreign."""
     path = Path(path)
@@ -121,6 +150,9 @@ def load(directory: str | Path, learner, config: dict, mutable: frozenset[str] =
     """
     path = checkpoint_path(directory)
     tensors, meta = read(path)
+    if meta.get("weights_only"):
+        raise CheckpointError(f"{path} holds the online network only (an evaluator's best weights): it cannot "
+                              "resume training; act with it (--weights)")
     if meta["fingerprint"] != learner.fingerprint:
         raise CheckpointError(f"{path}: network fingerprint {meta['fingerprint']} differs from this "
                               f"learner's {learner.fingerprint} (another architecture, e.g. dueling on/off)")

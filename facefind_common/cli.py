@@ -123,10 +123,10 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("--dataset", type=Path, default=None, help="capture for replay actors and the evaluator")
     u.add_argument("--eval-every", type=int, default=5000, help="evaluator: every this many updates")
     u.add_argument("--epsilon", default="linear",
-                   help="actors' exploration: linear (facefind train's schedule over learner updates, the default), "
+                   help="actors' exploration: linear (facefind train's schedule, sent by the learner; the default), "
                         "apex (the Ape-X extension: per-actor eps_i = 0.4^(1+7i/(N-1))) or a fixed number")
     u.add_argument("--seed", type=int, default=None,
-                   help="seeds the learner (DQNConfig.seed) and the actors (each adds its index); default 0")
+                   help="seeds the learner (DQNConfig.seed) and the actors (each offsets it by its index); default 0")
     u.set_defaults(func=_up)
 
     for name in SERVICES:

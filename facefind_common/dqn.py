@@ -281,17 +281,15 @@ def train(env, cfg: DQNConfig, *, eval_fn: EvalFn | None = None, on_progress: Pr
             ckpt.save(Path(checkpoint_dir), learner, cfg.to_dict(), counters, rng)
 
     best: list[tuple[float, float]] = []
-    best_file = None if checkpoint_dir is None else ckpt.checkpoint_path(Path(checkpoint_dir) / "best")
-    if resume and best_file is not None and best_file.is_file():  # a resumed run keeps its best so far
-        kept = ckpt.read(best_file)[1]["counters"].get("eval", {})
-        best.append((float(kept.get("success_rate", -1.0)), -float(kept.get("avg_steps", math.inf))))
+    if resume and checkpoint_dir is not None:  # a resumed run keeps its best so far
+        best += [k for k in [ckpt.best_key(Path(checkpoint_dir) / "best")] if k is not None]
 
     def run_eval() -> None:
         if eval_fn is not None:
             result = {"updates": learner.updates, "env_steps": counters["env_steps"], **eval_fn(learner)}
             evals.append(result)
             # The curves are not monotone (Fig 6): keep the best-evaluated weights for deployment as well.
-            key = (float(result.get("success_rate", math.nan)), -float(result.get("avg_steps", math.nan)))
+            key = ckpt.eval_key(result)
             if checkpoint_dir is not None and math.isfinite(sum(key)) and (not best or key > best[0]):
                 best[:] = [key]
                 kept = {k: result[k] for k in ("updates", "success_rate", "avg_steps", "avg_reward", "gap")

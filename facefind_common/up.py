@@ -67,6 +67,7 @@ def commands(cfg: UpConfig, run_dir: Path, dataset: Path | None = None) -> dict[
                                          *(["--epsilon", cfg.epsilon] if cfg.epsilon != "linear" else []))
     out["evaluator"] = service_argv("services.actor", *rig, *c, "--evaluate", "--persons", cfg.persons, *data,
                                     "--eval-every", str(cfg.eval_every),
+                                    "--best-dir", str(run_dir / "checkpoint" / "best"),
                                     *(["--eval-persons", cfg.eval_persons] if cfg.eval_persons else []))
     if cfg.rig == "ptz" and cfg.bridge:
         # The emulated EVI-D70 renders the pybullet ptz scene; 4x faster moves than the real camera.

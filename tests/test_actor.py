@@ -145,3 +145,65 @@ def test_actor_waits_for_a_learner_after_its_start_up_allowance(tmp_path):
             actor.stop.set()
             runner.join(10)
             actor.close()
+
+
+def test_evaluator_keeps_the_best_evaluated_weights_across_a_restart(tmp_path):
+    """With --best-dir the evaluator writes the weights of its best evaluation so far (success, then fewer
+    steps): a worse one leaves the file alone, a better one replaces it, a restarted evaluator keeps it;
+    --weights reads it and a resume refuses it (there is no optimiser in it)."""
+    from types import SimpleNamespace
+
+    import torch
+
+    from facefind_common import checkpoint as ckpt
+    from facefind_common.dqn import DQNConfig, DQNLearner
+    from facefind_common.network import QNetwork
+    from services.actor.evaluator import Evaluator
+
+    g = small_ptz_grid()
+    path = make_capture(tmp_path / "ptz.mcap", g, centred_at((1, 1), scale=1.0))
+    best = tmp_path / "run" / "checkpoint" / "best"
+
+    def result(success, steps):
+        return SimpleNamespace(success_rate=success, avg_steps=steps, avg_reward=0.0, gap=1.0)
+
+    def offer(evaluator, version, success, steps):
+        torch.manual_seed(version)
+        assert evaluator.policy.load(wire.Weights.from_state_dict(QNetwork().state_dict(), version=version, run="r.0"))
+        evaluator.keep_if_best(result(success, steps))
+        return {k: v.clone() for k, v in evaluator.policy.net.state_dict().items()}
+
+    def kept():
+        tensors, updates = ckpt.online_weights(best)
+        return tensors, updates, ckpt.read(ckpt.checkpoint_path(best))[1]["counters"]["eval"]["success_rate"]
+
+    with bus.open_session("peer", listen=[f"tcp/127.0.0.1:{free_port()}"]) as session:
+        first = Evaluator(session, "ptz", make_replay_env(path), best_dir=best)
+        try:
+            w100 = offer(first, 100, 0.5, 6.0)
+            offer(first, 200, 0.4, 3.0)  # worse success: not kept
+            offer(first, 300, 0.5, 7.0)  # same success, more steps: not kept
+            tensors, updates, success = kept()
+            assert (updates, success) == (100, 0.5)
+            assert all(torch.equal(tensors[k], w100[k]) for k in w100)
+            w400 = offer(first, 400, 0.5, 5.0)  # same success, fewer steps: kept
+            assert kept()[1] == 400
+        finally:
+            first.close()
+        again = Evaluator(session, "ptz", make_replay_env(path), best_dir=best)  # a restarted evaluator
+        try:
+            offer(again, 500, 0.45, 2.0)
+            tensors, updates, _ = kept()
+            assert updates == 400 and all(torch.equal(tensors[k], w400[k]) for k in w400)
+        finally:
+            again.close()
+        ckpt.checkpoint_path(best).write_bytes(b"not a checkpoint")  # corrupt: ignored, then replaced
+        third = Evaluator(session, "ptz", make_replay_env(path), best_dir=best)
+        try:
+            assert third.best is None
+            offer(third, 600, 0.1, 9.0)
+            assert kept()[1] == 600
+        finally:
+            third.close()
+    with pytest.raises(ckpt.CheckpointError, match="cannot resume"):
+        ckpt.load(best, DQNLearner(DQNConfig()), DQNConfig().to_dict())

@@ -25,6 +25,8 @@ def test_up_runs_every_service_and_stops_by_itself(tmp_path, small_ptz_capture):
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["reason"].startswith("time budget")
     assert (run_dir / "checkpoint" / "checkpoint.safetensors").exists()  # the learner checkpointed on SIGTERM
+    if summary["evals"]:  # the evaluator kept the best-evaluated weights where facefind train keeps its own
+        assert (run_dir / "checkpoint" / "best" / "checkpoint.safetensors").exists()
     assert list((run_dir / "recording").glob("*.mcap"))
     left = subprocess.run(["pgrep", "-af", str(run_dir)], capture_output=True, text=True).stdout.strip()
     assert not left, left

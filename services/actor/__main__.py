@@ -19,7 +19,8 @@ def main(argv=None) -> int:
             service = Evaluator(session, cfg.rig, env, eval_every=args.eval_every, episodes=args.episodes,
                                 component=cfg.actor_id, persons=format_persons(persons),
                                 held_out=args.eval_persons is not None
-                                and not set(persons) & set(parse_persons(cfg.persons)))
+                                and not set(persons) & set(parse_persons(cfg.persons)),
+                                best_dir=args.best_dir)
         else:
             service = Actor(cfg, session)
         install_stop_handlers(service.stop)

@@ -23,6 +23,7 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -354,6 +355,8 @@ def parse_args(argv=None) -> tuple[ActorConfig, argparse.Namespace]:
     p.add_argument("--eval-every", type=int, default=5000, help="evaluator: every this many weights versions")
     p.add_argument("--eval-persons", default=None, help="evaluator: held-out persons (default: --persons)")
     p.add_argument("--episodes", type=int, default=100, help="evaluator: episodes per evaluation")
+    p.add_argument("--best-dir", type=Path, default=None, metavar="DIR",
+                   help="evaluator: keep the best-evaluated weights here (facefind up: RUN/checkpoint/best)")
     a = p.parse_args(argv)
     if a.epsilon not in ("apex", "linear"):
         try:

@@ -2,17 +2,23 @@
 
 It watches the weights and, each time the version passes a multiple of `eval_every` (5000 updates in the
 paper), runs 100 greedy episodes from held-out starts of a capture (where the BFS oracle knows the optimum)
-and publishes an EvalResult with the Fig 7 probe Q-values.
+and publishes an EvalResult with the Fig 7 probe Q-values. With `best_dir` (facefind up gives it
+RUN/checkpoint/best, where facefind train keeps its own) it also writes the weights of the best evaluation
+so far (success, then fewer steps) there: the curves are not monotone, and those are the ones to deploy
+(`--weights RUN/checkpoint/best`). A restarted evaluator keeps a better best it finds there.
 """
 
 from __future__ import annotations
 
+import math
 import threading
+from pathlib import Path
 
 import numpy as np
 import torch
 
 from facefind_common import bus, wire
+from facefind_common import checkpoint as ckpt
 from facefind_common.evaluate import evaluate, probe_start_ids, probe_states
 
 from .actor import Policy
@@ -21,7 +27,7 @@ from .actor import Policy
 class Evaluator:
     def __init__(self, session, rig: str, env, *, eval_every: int = 5000, episodes: int = 100,
                  component: str = "evaluator", seed: int = 1234, persons: str | None = None,
-                 held_out: bool = False):
+                 held_out: bool = False, best_dir: Path | None = None):
         torch.set_num_threads(1)
         self.rig, self.env, self.eval_every, self.episodes, self.seed = rig, env, eval_every, episodes, seed
         self.policy = Policy()
@@ -37,6 +43,12 @@ class Evaluator:
         self.probe_obs = probe_states(env, self.probes)
         self.next_milestone = 0  # evaluate the first weights seen at or past each multiple of eval_every
         self.results: list[wire.EvalResult] = []
+        self.best_dir = best_dir
+        self.best = None
+        try:
+            self.best = ckpt.best_key(best_dir) if best_dir is not None else None
+        except ckpt.CheckpointError as e:  # unreadable: the next evaluation's weights replace it
+            print(f"{component}: ignoring the best weights kept in {best_dir}: {e}", flush=True)
         self.stop = threading.Event()
 
     def evaluate_now(self) -> wire.EvalResult:
@@ -47,6 +59,7 @@ class Evaluator:
                               success_rate=res.success_rate, optimality_gap=res.gap if res.gap else float("nan"),
                               n_episodes=res.episodes, q_values=with_q.astype(np.float32),
                               evaluator=self.component, persons=self.persons, held_out=self.held_out)
+        self.keep_if_best(res)  # before the result goes out: whoever sees it finds the weights already kept
         self.pub_eval.put(msg.encode())
         self.pub_stats.put(wire.Stats(component=self.component, values={
             "iteration": res.iteration, "success_rate": res.success_rate, "avg_steps": res.avg_steps,
@@ -54,6 +67,19 @@ class Evaluator:
             "gap": res.gap or float("nan")}).encode())
         self.results.append(msg)
         return msg
+
+    def keep_if_best(self, res) -> None:
+        kept = {"updates": self.policy.version, "success_rate": res.success_rate, "avg_steps": res.avg_steps,
+                "avg_reward": res.avg_reward, "gap": res.gap}
+        key = ckpt.eval_key(kept)
+        if self.best_dir is None or not math.isfinite(sum(key)) or (self.best is not None and key <= self.best):
+            return
+        try:
+            ckpt.save_online(self.best_dir, self.policy.net, self.policy.version,
+                             {"eval": kept, "run": self.policy.run})
+            self.best = key
+        except OSError as e:  # a full or read-only disk must not stop the evaluations
+            print(f"{self.component}: could not keep the best weights in {self.best_dir}: {e}", flush=True)
 
     def run(self) -> None:
         while not self.stop.wait(0.05):
