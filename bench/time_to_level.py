@@ -237,7 +237,7 @@ def summarize(outcomes: list[Outcome], envs: list[str], seeds: list[int]) -> lis
             lines.append(f"ratio up/train, {env}, seed {seed}: {ratio(by.get(('up', seed)), by.get(('train', seed)))}")
         pairs = [(by[("up", s)], by[("train", s)]) for s in seeds if ("up", s) in by and ("train", s) in by]
         up_wins = sum(1 for u, t in pairs if u.reached and (not t.reached or u.time_s < t.time_s))
-        med = {sys_: median_time([o for (name, _), o in by.items() if name == sys_]) for sys_ in ("up", "train")}
+        med = {"up": median_time([u for u, _ in pairs]), "train": median_time([t for _, t in pairs])}  # paired seeds
         if med["up"] and med["train"]:
             (mu, eu), (mt, et) = med["up"], med["train"]
             shown = {k: f"{v[0]:.0f} s" + ("" if v[1] else " (a bound: runs that did not reach it)")
