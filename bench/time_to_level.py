@@ -288,7 +288,11 @@ def summarize_existing(dirs: list[Path], out: Path, level: float) -> int:
         if not path.is_file():
             print(f"time_to_level: no results.json in {d}", file=sys.stderr)
             return 2
-        outcomes += [Outcome(**o) for o in json.loads(path.read_text())]
+        try:  # results from before --seeds have no seed: they were seed 0
+            outcomes += [Outcome(**{"seed": 0, **o}) for o in json.loads(path.read_text())]
+        except (ValueError, TypeError) as e:
+            print(f"time_to_level: {path} is not a results.json of this bench: {e}", file=sys.stderr)
+            return 2
     keys = [(o.env, o.system, o.seed) for o in outcomes]
     if len(set(keys)) != len(keys):
         print("time_to_level: the same env, system and seed appear twice; pool invocations of different seeds",
