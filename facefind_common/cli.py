@@ -7,6 +7,18 @@ import sys
 from pathlib import Path
 
 
+def epsilon_arg(text: str) -> str:
+    """argparse type of every --epsilon (actors, the bridge, `facefind up`): linear, apex or a number in [0, 1]."""
+    if text in ("apex", "linear"):
+        return text
+    try:
+        if 0.0 <= float(text) <= 1.0:
+            return text
+    except ValueError:
+        pass
+    raise argparse.ArgumentTypeError(f"must be apex, linear or a number in [0, 1], got {text!r}")
+
+
 def _capture(args) -> int:
     from .capture import CaptureSpec, capture, coverage_table, parse_persons
     from .dataset import load
@@ -45,14 +57,6 @@ def _oracle(args) -> int:
 def _up(args) -> int:
     from .up import UpConfig, run
 
-    if args.epsilon not in ("apex", "linear"):
-        try:
-            if not 0.0 <= float(args.epsilon) <= 1.0:
-                raise ValueError
-        except ValueError:
-            print(f"facefind up: --epsilon must be apex, linear or a number in [0, 1], got {args.epsilon!r}",
-                  file=sys.stderr)
-            return 2
     cfg = UpConfig(rig=args.rig, actors=args.actors, env=args.env or ("mixed" if args.rig == "ptz" else "replay"),
                    persons=args.persons, eval_persons=args.eval_persons, port=args.port, run_dir=args.run_dir,
                    until_success=args.until_success, time_budget=args.time_budget, record=not args.no_record,
@@ -122,7 +126,7 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("--set", action="append", metavar="KEY=VALUE", help="learner DQNConfig override")
     u.add_argument("--dataset", type=Path, default=None, help="capture for replay actors and the evaluator")
     u.add_argument("--eval-every", type=int, default=5000, help="evaluator: every this many updates")
-    u.add_argument("--epsilon", default="linear",
+    u.add_argument("--epsilon", default="linear", type=epsilon_arg,
                    help="actors' exploration: linear (facefind train's schedule, sent by the learner; the default), "
                         "apex (the Ape-X extension: per-actor eps_i = 0.4^(1+7i/(N-1))) or a fixed number")
     u.add_argument("--seed", type=int, default=None,

@@ -156,6 +156,17 @@ def test_a_malformed_camera_url_is_a_clear_error(capsys):
     assert "unknown transport scheme" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("flags, why", [(["--epsilon", "greedy"], "--epsilon: must be apex, linear"),
+                                        (["--epsilon", "1.5"], "--epsilon: must be apex, linear"),
+                                        (["--epsilon", "apex", "--index", "2", "--n-actors", "2"], "--index 2")])
+def test_bad_acting_flags_are_refused_before_the_camera_is_opened(flags, why, capsys):
+    """Exit 2 with the reason, at parse time: no camera is reachable at port 1, so a later failure would
+    show as a camera error (or, before, as a crash at the first epsilon-greedy action)."""
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main(["--camera", "visca-udp://127.0.0.1:1", "--connect-timeout", "0.1", *flags])
+    assert exit_info.value.code == 2 and why in capsys.readouterr().err
+
+
 def test_table1_actions_are_32_and_128_units(world):
     # pan_sign -1: the MDP's +pan turns left like the sim rig, VISCA's +pan turns right
     assert world.action_units == ((0, -128), (0, -32), (0, 32), (0, 128), (128, 0), (32, 0), (-32, 0), (-128, 0))

@@ -45,7 +45,7 @@ def test_up_passes_the_exploration_choice_to_actors_only(tmp_path):
     assert "--epsilon" not in apex["evaluator"]
     bad = subprocess.run([sys.executable, "-m", "facefind_common.cli", "up", "--epsilon", "1.5"],
                          capture_output=True, text=True, timeout=60)
-    assert bad.returncode == 2 and "--epsilon must be" in bad.stderr
+    assert bad.returncode == 2 and "--epsilon: must be apex, linear" in bad.stderr
 
 
 def test_up_seed_reaches_the_learner_and_every_actor(tmp_path):

@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from facefind_common import bus, wire
+from facefind_common.cli import epsilon_arg
 from facefind_common.dqn import DQNConfig, apex_epsilon, linear_epsilon
 from facefind_common.network import QNetwork
 from facefind_common.replay import SegmentBuilder
@@ -345,7 +346,7 @@ def parse_args(argv=None) -> tuple[ActorConfig, argparse.Namespace]:
     p.add_argument("--mode", choices=["client", "peer"], default=d.mode)
     p.add_argument("--index", type=int, default=d.index)
     p.add_argument("--n-actors", type=int, default=d.n_actors)
-    p.add_argument("--epsilon", default=d.epsilon, help="apex | linear | a fixed value in [0, 1]")
+    p.add_argument("--epsilon", default=d.epsilon, type=epsilon_arg, help="linear | apex | a fixed value in [0, 1]")
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--weights", default=None, metavar="CHECKPOINT",
                    help="act with this checkpoint (file, or the run folder of facefind train / the learner) "

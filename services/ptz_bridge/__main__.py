@@ -19,6 +19,7 @@ from pathlib import Path
 import torch
 
 from facefind_common import bus
+from facefind_common.cli import epsilon_arg
 from facefind_common.grid import ptz_grid
 from facefind_common.mdp import DetectorConfig
 from facefind_common.visca import MODELS, ViscaError
@@ -55,7 +56,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--zenoh-mode", choices=("client", "peer"), default="client")
     g.add_argument("--id", default=COMPONENT, help=f"component id (default {COMPONENT})")
     g = p.add_argument_group("acting (collect)")
-    g.add_argument("--epsilon", default="linear", help="linear (default) | apex | a fixed value in [0, 1]")
+    g.add_argument("--epsilon", default="linear", type=epsilon_arg,
+                   help="linear (default) | apex | a fixed value in [0, 1]")
     g.add_argument("--index", type=int, default=0, help="Ape-X epsilon: this actor's index")
     g.add_argument("--n-actors", type=int, default=1)
     g.add_argument("--seed", type=int, default=0)
@@ -114,7 +116,10 @@ def open_camera(args, stop: threading.Event, timeout: float | None) -> PTZCamera
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not 0 <= args.index < max(args.n_actors, 1):  # before the camera moves, not at its first action
+        parser.error(f"--index {args.index} must lie in 0..{max(args.n_actors, 1) - 1}")
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
     stop = threading.Event()
     previous = {}
