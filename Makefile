@@ -12,7 +12,7 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q -e '.[dev]'
 	touch $(STAMP)
 
-.PHONY: venv up test lint bench
+.PHONY: venv up test lint bench compose-test
 venv: $(STAMP)
 
 up: $(STAMP)
@@ -30,6 +30,21 @@ test: $(STAMP) $(NODE_READER)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
+
+# `docker compose up` on a real Docker engine (tests/compose_real/run.py; docs/compose.md). Needs a running
+# dockerd (root) and debootstrap; Compose v2 is PyPI's compose-go, pinned here, in its own tool venv.
+COMPOSE_GO_VERSION := 2.40.3
+COMPOSE_VENV := .venv-compose
+COMPOSE := $(COMPOSE_VENV)/bin/docker-compose
+COMPOSE_STAMP := $(COMPOSE_VENV)/.compose-go-$(COMPOSE_GO_VERSION)
+
+$(COMPOSE_STAMP):
+	python3 -m venv $(COMPOSE_VENV)
+	$(COMPOSE_VENV)/bin/pip install -q compose-go==$(COMPOSE_GO_VERSION)
+	touch $(COMPOSE_STAMP)
+
+compose-test: $(STAMP) $(NODE_READER) $(COMPOSE_STAMP)
+	COMPOSE=$(COMPOSE) $(PY) tests/compose_real/run.py $(ARGS)
 
 bench: $(STAMP)
 	$(PY) bench/replay_env.py

@@ -8,6 +8,8 @@ services:
     profiles: ["camera"]
     restart: unless-stopped
     depends_on:
+      secrets:
+        condition: service_completed_successfully
       router:
         condition: service_started
     # devices:
@@ -15,6 +17,9 @@ services:
     #   - /dev/video0:/dev/video0
     volumes:
       - runs:/runs
+      - secrets:/secrets:ro
+    environment:
+      FACEFIND_SECRETS: /secrets
     command: ["python", "-m", "services.ptz_bridge", "--connect", "tcp/router:7447", "--mode", "collect",
               "--camera", "${FACEFIND_CAMERA:?set FACEFIND_CAMERA (serial device or visca-udp://host:52381)}",
               "--video", "${FACEFIND_VIDEO:?set FACEFIND_VIDEO (device index, /dev/videoN or a URL)}"]

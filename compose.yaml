@@ -1,14 +1,26 @@
 # facefind on Docker: `docker compose up` starts the ptz system (router, learner, actors, evaluator,
 # recorder, camera emulator, bridge); `docker compose up --scale actor=4` runs more actors.
 # Real camera: `docker compose -f compose.yaml -f compose.camera.yaml --profile camera up` (see README).
-# Every command line here is also run by tests/test_compose.py, with tcp/router:7447 mapped to loopback.
+# Every command line here is also run by tests/test_compose.py, with tcp/router:7447 mapped to loopback, and
+# the whole file by tests/compose_real/run.py (`make compose-test`) on a real Docker engine. docs/compose.md.
+# Variables (all optional):
+#   FACEFIND_ZENOH_IMAGE  the router image (default eclipse/zenoh:1.10.2, the eclipse-zenoh Python package's)
+#   FACEFIND_ROUTER_BIND  the host address the router's port 7447 is published on (default 127.0.0.1: this
+#                         machine only; 0.0.0.0 lets actors on other machines connect)
+#   FACEFIND_BASE_IMAGE   the facefind image's base (default python:3.11-slim)
+#   FACEFIND_EVAL_EVERY   the evaluator evaluates every this many updates (default 5000)
 name: facefind
 
 x-facefind: &facefind
   image: facefind:latest
-  build: .
+  build:
+    context: .
+    args:
+      BASE_IMAGE: ${FACEFIND_BASE_IMAGE:-python:3.11-slim}
   restart: unless-stopped
   depends_on:
+    secrets:
+      condition: service_completed_successfully
     router:
       condition: service_started
     capture:
@@ -16,16 +28,34 @@ x-facefind: &facefind
   volumes:
     - data:/data
     - runs:/runs
+    - secrets:/secrets:ro
   environment:
     FACEFIND_DATA: /data
+    FACEFIND_SECRETS: /secrets  # bus credentials, one identity per role (docs/security.md)
 
 services:
+  # One-shot: the bus credentials and the router's auth + access-control config, into the secrets volume.
+  # Idempotent: existing credentials are kept, so a restart or a second `up` changes nothing.
+  secrets:
+    <<: *facefind
+    restart: "no"
+    depends_on: []
+    volumes:
+      - secrets:/secrets
+    command: ["facefind", "secrets", "init", "/secrets"]
+
   router:
-    image: eclipse/zenoh:1.1.0
+    image: ${FACEFIND_ZENOH_IMAGE:-eclipse/zenoh:1.10.2}
     restart: unless-stopped
-    command: ["--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting"]
+    depends_on:
+      secrets:
+        condition: service_completed_successfully
+    volumes:
+      - secrets:/secrets:ro
+    # router.json5 is a zenohd config (usrpwd auth against /secrets/users.txt, access control per role).
+    command: ["--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting", "-c", "/secrets/router.json5"]
     ports:
-      - "7447:7447"
+      - "${FACEFIND_ROUTER_BIND:-127.0.0.1}:7447:7447"
 
   capture:
     <<: *facefind
@@ -61,12 +91,21 @@ services:
   evaluator:
     <<: *facefind
     command: ["python", "-m", "services.actor", "--rig", "ptz", "--connect", "tcp/router:7447",
-              "--evaluate", "--dataset", "/data/ptz-p0.mcap", "--best-dir", "/runs/ptz/checkpoint/best"]
+              "--evaluate", "--dataset", "/data/ptz-p0.mcap", "--best-dir", "/runs/ptz/checkpoint/best",
+              "--eval-every", "${FACEFIND_EVAL_EVERY:-5000}"]
 
   recorder:
     <<: *facefind
     command: ["python", "-m", "services.recorder", "--rig", "ptz", "--connect", "tcp/router:7447",
               "--out", "/runs/ptz/recording"]
+
+  # The Foxglove live view (docs/liveview.md): open ws://localhost:8765 in Foxglove or Lichtblick.
+  liveview:
+    <<: *facefind
+    command: ["python", "-m", "services.liveview", "--rig", "ptz", "--connect", "tcp/router:7447",
+              "--host", "0.0.0.0"]
+    ports:
+      - "127.0.0.1:8765:8765"
 
   camera-emulator:
     <<: *facefind
@@ -82,6 +121,8 @@ services:
   bridge:
     <<: *facefind
     depends_on:
+      secrets:
+        condition: service_completed_successfully
       router:
         condition: service_started
       camera-emulator:
@@ -92,3 +133,4 @@ services:
 volumes:
   data:
   runs:
+  secrets:

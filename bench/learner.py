@@ -1,28 +1,35 @@
-"""Learner throughput: the full update step against the network's raw compute peak, and what speeds it up.
+"""Learner throughput against the machine: the update's FLOPs, achieved GFLOP/s, the matmul peaks, speed flags.
 
+First the machine: fp32 and bf16 matmul peaks (2048x2048, one thread; the GPU's too when torch.cuda is
+available), and the update's FLOPs counted from the network's conv/linear MACs (forward on s' through the
+target net, forward on s through the online net, backward ~2x the online forward; a double-DQN forward more).
+
+Then each speed flag (DQNConfig fields: bf16, channels_last, compile, batch_size/update_every, torch_threads):
 (a) full step: sample from a filled replay, numpy -> torch, forward, backward, Adam step, periodic target
     sync (DQNLearner.update, the function both the single-process loop and the distributed learner call);
 (b) raw peak: DQNLearner.update_tensors on resident tensors (no replay, no conversion);
-(c) a / b, goal >= 0.7.
-Then variants: torch threads, channels_last, fused Adam, torch.compile, where uint8 -> float happens, how
-the replay gathers a batch, and which grad mode acting uses. Kept as defaults (DQNLearner, DQNConfig):
-channels_last weights, 1 torch thread, uint8 -> float inside the network, fancy-index gathering, acting
-under inference_mode. Fused Adam is measured but not kept (gain at noise level; see dqn._adam).
+(c) a / b: how much of the step the replay sampler and the conversion cost.
+Each row gives updates/s, samples/s (updates/s x batch: what learning speed depends on at a fixed replay
+ratio), achieved GFLOP/s and its share of the fp32 and bf16 peaks, and samples/s against today's default.
+Then the smaller variants: fused Adam, where uint8 -> float happens, how the replay gathers a batch, and
+which grad mode acting uses (--all).
 
-Timings interleave (a) and (b) in short chunks and take the median chunk, so drift from other users of the
-machine hits both alike. Each figure is given twice: per wall-clock second and per CPU second of this
-process (time.process_time). On a machine shared with other jobs the wall figure swings by 2-5x between
-runs; with one thread the CPU figure does not (it excludes time spent waiting for a core), so decisions
-between variants use it. With two threads the CPU figure counts both threads, so there only wall counts.
+Timings interleave the variants in short chunks and take the median chunk, so drift from other users of the
+machine hits all alike. Each figure is given per wall-clock second and per CPU second of this process
+(time.process_time). On a machine shared with other jobs the wall figure swings by 2-5x between runs; with
+one thread the CPU figure does not (it excludes time spent waiting for a core), so decisions between
+variants use it. With two threads the CPU figure counts both threads, so there only wall counts.
 
-    .venv/bin/python bench/learner.py            # full table (~2 min on 2 cores)
+    .venv/bin/python bench/learner.py            # machine peaks + speed flags (~2 min on 2 cores)
     .venv/bin/python bench/learner.py --quick    # fewer repetitions
-    .venv/bin/python bench/learner.py --compile  # also torch.compile (adds ~1 min of compilation)
+    .venv/bin/python bench/learner.py --compile  # also torch.compile (adds compilation, timed)
+    .venv/bin/python bench/learner.py --all      # also the smaller variants (conversion, gathering, acting)
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import statistics
 import sys
@@ -76,24 +83,140 @@ def interleaved(fns: dict, chunk: int, reps: int) -> dict:
     return {k: (statistics.median(wall[k]), statistics.median(cpu[k])) for k in fns}
 
 
-def learner_for(cfg: DQNConfig, channels_last: bool = True, fused: bool = False) -> DQNLearner:
-    learner = DQNLearner(cfg)  # channels_last weights, foreach Adam: the defaults
-    if not channels_last:
-        learner.online.to(memory_format=torch.contiguous_format)
-        learner.target.to(memory_format=torch.contiguous_format)
+# ---- the machine and the update's arithmetic ---------------------------------------------------------------
+
+def forward_macs(net: torch.nn.Module) -> int:
+    """Multiply-accumulates of one frame's forward pass, summed over the conv and linear layers."""
+    macs = [0]
+
+    def hook(m, _inp, out):
+        per_out = (m.in_channels // m.groups * m.kernel_size[0] * m.kernel_size[1]
+                   if isinstance(m, torch.nn.Conv2d) else m.in_features)
+        macs[0] += out[0].numel() * per_out  # out[0]: one frame
+
+    hooks = [m.register_forward_hook(hook) for m in net.modules() if isinstance(m, (torch.nn.Conv2d, torch.nn.Linear))]
+    try:
+        with torch.no_grad():
+            net(torch.zeros(1, 84, 84, dtype=torch.uint8, device=next(net.parameters()).device))
+    finally:
+        for h in hooks:
+            h.remove()
+    return macs[0]
+
+
+def update_flops(cfg: DQNConfig) -> float:
+    """FLOPs of one update: target forward on s', online forward on s, backward ~2x that forward (input and
+    weight gradients), plus the online forward on s' for double DQN. 1 MAC = 2 FLOPs."""
+    from facefind_common.network import QNetwork
+
+    fwd = 2 * forward_macs(QNetwork(cfg.n_actions, cfg.dueling))
+    passes = 1 + 1 + 2 + (1 if cfg.double_dqn else 0)
+    return float(fwd * passes * cfg.batch_size)
+
+
+def matmul_peak(dtype: torch.dtype, device: str = "cpu", n: int = 2048, seconds: float = 1.5) -> tuple[float, float]:
+    """(GFLOP/s per wall second, per CPU second) of an n x n matmul in `dtype` on the current threads."""
+    a = torch.randn(n, n, device=device).to(dtype)
+    b = torch.randn(n, n, device=device).to(dtype)
+    sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
+    for _ in range(2):
+        a @ b
+    sync()
+    walls, cpus = [], []
+    t_end = time.perf_counter() + seconds
+    while time.perf_counter() < t_end or len(walls) < 3:
+        w0, c0 = time.perf_counter(), time.process_time()
+        for _ in range(4):
+            a @ b
+        sync()
+        walls.append((time.perf_counter() - w0) / 4)
+        cpus.append((time.process_time() - c0) / 4)
+    flops = 2.0 * n**3
+    # the best chunk: a peak is what the core can do, other users of the machine only take from it
+    return flops / min(walls) / 1e9, flops / max(min(cpus), 1e-9) / 1e9
+
+
+# ---- speed flags ----------------------------------------------------------------------------------------------
+
+def learner_for(cfg: DQNConfig, fused: bool = False) -> DQNLearner:
+    learner = DQNLearner(cfg)
     if fused:
         learner.optimizer = torch.optim.Adam(learner.online.parameters(), lr=cfg.lr, eps=cfg.adam_eps, fused=True)
     return learner
 
 
-def full_vs_raw(cfg, replay, rng, chunk, reps, **variant) -> dict:
-    learner = learner_for(cfg, **variant)
-    sample_rng = np.random.default_rng(1)
-    resident = resident_batch(learner, cfg.batch_size, rng)
-    return interleaved({
-        "full": lambda: learner.update(replay.sample(cfg.batch_size, sample_rng)),
-        "raw": lambda: learner.update_tensors(*resident),
-    }, chunk, reps)
+def speed_flags(args) -> dict[str, tuple[dict, dict]]:
+    """name -> (DQNConfig overrides, extra learner options). batch 128 every 4 env steps keeps 32 samples per
+    env step (the replay ratio) with a quarter of the updates."""
+    flags = {
+        "fp32 [today's default]": ({}, {}),
+        "fp32 contiguous (no channels_last)": ({"channels_last": False}, {}),
+        "fp32 fused Adam": ({}, {"fused": True}),
+        "bf16": ({"bf16": True}, {}),
+        "fp32 batch 128 / 4 steps": ({"batch_size": 128, "update_every": 4}, {}),
+        "bf16 batch 128 / 4 steps": ({"bf16": True, "batch_size": 128, "update_every": 4}, {}),
+        "bf16 batch 64 / 2 steps": ({"bf16": True, "batch_size": 64, "update_every": 2}, {}),
+    }
+    if args.compile:
+        flags["compile fp32"] = ({"compile": True}, {})
+        flags["compile bf16"] = ({"compile": True, "bf16": True}, {})
+        flags["compile bf16 batch 128 / 4"] = ({"compile": True, "bf16": True, "batch_size": 128,
+                                                "update_every": 4}, {})
+    return flags
+
+
+def time_flags(flags, base: DQNConfig, replay, rng, chunk_s: float, reps: int) -> dict:
+    """{name: (cfg, {"full": (wall, cpu), "raw": (wall, cpu)}, compile_s)} per update, interleaved chunks."""
+    fns, cfgs, compile_s = {}, {}, {}
+    for name, (over, extra) in flags.items():
+        cfg = dataclasses.replace(base, **over)
+        learner = learner_for(cfg, **extra)
+        sample_rng = np.random.default_rng(1)
+        resident = resident_batch(learner, cfg.batch_size, rng)
+        t0 = time.perf_counter()
+        learner.update_tensors(*resident)  # the first call: compiles when cfg.compile
+        compile_s[name] = time.perf_counter() - t0
+        # chunks of about the same work whatever the batch: 32 samples x `chunk` per chunk
+        n = max(1, round(chunk_s * 32 / cfg.batch_size))
+        fns[(name, "full")] = (lambda lr=learner, c=cfg, r=sample_rng: lr.update(replay.sample(c.batch_size, r)), n)
+        fns[(name, "raw")] = (lambda lr=learner, t=resident: lr.update_tensors(*t), n)
+        cfgs[name] = cfg
+    timed = interleaved_n(fns, reps)
+    return {name: (cfgs[name], {"full": timed[(name, "full")], "raw": timed[(name, "raw")]}, compile_s[name])
+            for name in flags}
+
+
+def interleaved_n(fns: dict, reps: int) -> dict:
+    """Like interleaved() with a chunk length per fn: {key: (fn, n)} -> {key: (wall s, cpu s) per call}."""
+    for fn, _ in fns.values():
+        for _ in range(2):
+            fn()
+    wall = {k: [] for k in fns}
+    cpu = {k: [] for k in fns}
+    for _ in range(reps):
+        for k, (fn, n) in fns.items():
+            w0, c0 = time.perf_counter(), time.process_time()
+            for _ in range(n):
+                fn()
+            wall[k].append((time.perf_counter() - w0) / n)
+            cpu[k].append((time.process_time() - c0) / n)
+    return {k: (statistics.median(wall[k]), statistics.median(cpu[k])) for k in fns}
+
+
+def print_flag_table(threads: int, results: dict, peaks: dict) -> None:
+    base_cfg, base_t, _ = next(iter(results.values()))
+    base_sps = base_cfg.batch_size / base_t["full"][1]
+    p32, p16 = peaks["fp32"][1], peaks["bf16"][1]
+    print(f"{'threads':>7}  {'flag':<34} {'upd/s':>7} {'upd/s':>7} {'(c)':>5} {'samples/s':>9} {'GFLOP/s':>8} "
+          f"{'%fp32':>6} {'%bf16':>6} {'x today':>7}  {'first call':>10}")
+    print(f"{'':>7}  {'':<34} {'wall':>7} {'CPU':>7} {'a/b':>5} {'CPU':>9} {'CPU':>8} {'peak':>6} {'peak':>6} "
+          f"{'(CPU)':>7}")
+    for name, (cfg, t, first) in results.items():
+        (fw, fc), (_rw, rc) = t["full"], t["raw"]
+        gflops = update_flops(cfg) / fc / 1e9
+        sps = cfg.batch_size / fc
+        print(f"{threads:>7}  {name:<34} {1 / fw:7.1f} {1 / fc:7.1f} {rc / fc:5.2f} {sps:9.0f} {gflops:8.1f} "
+              f"{100 * gflops / p32:5.0f}% {100 * gflops / p16:5.0f}% {sps / base_sps:7.2f}  {first:9.2f}s")
 
 
 def conversion_variants(cfg, rng, chunk, reps) -> dict:
@@ -179,33 +302,15 @@ def acting_variants(cfg, reps: int) -> dict:
     }, 50, reps)
 
 
-def compiled(cfg, replay, rng, chunk, reps) -> tuple[dict, float]:
-    learner = DQNLearner(cfg)
-    learner.online = torch.compile(learner.online)
-    learner.target = torch.compile(learner.target)
-    resident = resident_batch(learner, cfg.batch_size, rng)
-    t0 = time.perf_counter()
-    learner.update_tensors(*resident)
-    compile_s = time.perf_counter() - t0
-    sample_rng = np.random.default_rng(1)
-    return interleaved({
-        "full": lambda: learner.update(replay.sample(cfg.batch_size, sample_rng)),
-        "raw": lambda: learner.update_tensors(*resident),
-    }, chunk, reps), compile_s
-
-
-def row(threads: int, name: str, t: dict, note: str = "") -> None:
-    (fw, fc), (rw, rc) = t["full"], t["raw"]
-    print(f"{threads:>7}  {name:<24} {1 / fw:8.1f} {1 / rw:8.1f} {rw / fw:6.2f}   "
-          f"{1 / fc:8.1f} {1 / rc:8.1f} {rc / fc:6.2f}  {note}")
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--compile", action="store_true", help="also time torch.compile")
+    ap.add_argument("--all", action="store_true", help="also the smaller variants (conversion, gathering, acting)")
     ap.add_argument("--replay-size", type=int, default=DQNConfig.replay_size)
-    ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--threads", type=int, nargs="+", default=[1])
+    ap.add_argument("--only", nargs="+", default=None, help="flag names (substrings) to time; the first row is "
+                    "always today's default")
     ap.add_argument("--reps", type=int, default=0, help="timed chunks per variant (default 5, --quick 3)")
     ap.add_argument("--table-threads", type=int, default=DQNConfig.torch_threads)
     args = ap.parse_args()
@@ -213,46 +318,63 @@ def main() -> None:
     reps = args.reps or reps
     rng = np.random.default_rng(0)
     cfg = DQNConfig(replay_size=args.replay_size)
-    print(f"load average at start: {os.getloadavg()[0]:.1f} (other users of the machine)")
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads available, batch {cfg.batch_size}, "
-          f"replay {cfg.replay_size} slots, target sync every {cfg.target_update_period} updates")
+    print(f"load average at start: {' '.join(f'{x:.1f}' for x in os.getloadavg())} (1/5/15 min; other users)")
+    print(f"torch {torch.__version__}, {os.cpu_count()} CPUs, batch {cfg.batch_size}, replay {cfg.replay_size} "
+          f"slots, target sync every {cfg.target_update_period} updates")
+
+    torch.set_num_threads(1)
+    peaks = {"fp32": matmul_peak(torch.float32), "bf16": matmul_peak(torch.bfloat16)}
+    print("\nmatmul peak, 2048x2048, 1 thread (best chunk), GFLOP/s per wall / per CPU second:")
+    for k, (w, c) in peaks.items():
+        print(f"  cpu {k}: {w:7.1f} {c:7.1f}")
+    if torch.cuda.is_available():
+        for k, dt in (("fp32", torch.float32), ("tf32", None), ("bf16", torch.bfloat16)):
+            torch.backends.cuda.matmul.allow_tf32 = dt is None
+            w, _ = matmul_peak(dt or torch.float32, "cuda", n=8192)
+            print(f"  cuda {k} ({torch.cuda.get_device_name()}), 8192x8192: {w:9.1f} GFLOP/s")
+        torch.backends.cuda.matmul.allow_tf32 = False
+    macs = forward_macs(DQNLearner(cfg).online)
+    print(f"\nnetwork: {macs / 1e6:.2f} M MACs per frame forward; update at batch {cfg.batch_size}: "
+          f"{update_flops(cfg) / 1e9:.3f} GFLOP (fwd s' + fwd s + bwd 2x; 4 forward passes' worth)")
+
     t0 = time.perf_counter()
     replay = filled_replay(cfg, rng)
     print(f"replay filled in {time.perf_counter() - t0:.1f} s: {len(replay)} transitions, "
           f"{replay.nbytes / 2**20:.0f} MiB\n")
 
-    print("(a) full step vs (b) raw peak, updates/s (median of interleaved chunks); (c) = a / b")
-    print(f"{'':>7}  {'':<24} {'--- per wall second ---':>24}   {'--- per CPU second ---':>24}")
-    print(f"{'threads':>7}  {'variant':<24} {'(a) full':>8} {'(b) raw':>8} {'(c)':>6}   "
-          f"{'(a) full':>8} {'(b) raw':>8} {'(c)':>6}")
+    flags = speed_flags(args)
+    if args.only:
+        first = next(iter(flags))
+        flags = {k: v for k, v in flags.items() if k == first or any(o in k for o in args.only)}
+    print("speed flags: (a) full step (replay sample + update), (b) raw update on resident tensors, (c) = b/a "
+          "time share; samples/s = updates/s x batch; GFLOP/s and the peak shares per CPU second of (a)")
     for threads in args.threads:
         torch.set_num_threads(threads)
-        variants = {"torch defaults": {"channels_last": False}, "channels_last [default]": {},
-                    "channels_last+fused Adam": {"fused": True}}
-        for name, v in variants.items():
-            row(threads, name, full_vs_raw(cfg, replay, rng, chunk, reps, **v))
-        if args.compile:
-            try:
-                t, cs = compiled(cfg, replay, rng, chunk, reps)
-                row(threads, "torch.compile", t, f"(first call {cs:.0f} s)")
-            except Exception as e:  # compile needs a working C++ toolchain; report, don't die
-                print(f"{threads:>7}  torch.compile failed: {type(e).__name__}: {str(e)[:120]}")
+        try:
+            results = time_flags(flags, cfg, replay, rng, chunk, reps)
+        except Exception as e:  # compile needs a working C++ toolchain; report, don't die
+            print(f"{threads:>7}  failed: {type(e).__name__}: {str(e)[:200]}")
+            continue
+        print_flag_table(threads, results, peaks)
+    if threads != 1:
+        print("(with several threads the CPU columns count every thread: compare the wall column)")
     torch.set_num_threads(args.table_threads)
 
-    print(f"\nthe tables below use {torch.get_num_threads()} thread(s) (--table-threads)")
-    print("\nuint8 -> float32 placement, online forward+backward+Adam, ms/step (wall, CPU)")
-    for name, (w, c) in conversion_variants(cfg, rng, chunk, reps).items():
-        print(f"  {name:<56} {w * 1e3:8.2f} {c * 1e3:8.2f}")
-    print("\nbatch gathering, ms/batch of 32 (obs + next_obs) (wall, CPU)")
-    for name, (w, c) in sampling_variants(replay, cfg.batch_size, rng, reps).items():
-        print(f"  {name:<56} {w * 1e3:8.3f} {c * 1e3:8.3f}")
-    print("\nreplay operations, ms/call (wall, CPU), n_step=3")
-    for name, (w, c) in replay_ops(reps).items():
-        print(f"  {name:<56} {w * 1e3:8.3f} {c * 1e3:8.3f}")
-    print("\nacting, one frame, ms/action (wall, CPU)")
-    for name, (w, c) in acting_variants(cfg, reps).items():
-        print(f"  {name:<56} {w * 1e3:8.3f} {c * 1e3:8.3f}")
-    print(f"\nload average at end: {os.getloadavg()[0]:.1f}")
+    if args.all:
+        print(f"\nthe tables below use {torch.get_num_threads()} thread(s) (--table-threads)")
+        print("\nuint8 -> float32 placement, online forward+backward+Adam, ms/step (wall, CPU)")
+        for name, (w, c) in conversion_variants(cfg, rng, chunk, reps).items():
+            print(f"  {name:<56} {w * 1e3:8.2f} {c * 1e3:8.2f}")
+        print("\nbatch gathering, ms/batch of 32 (obs + next_obs) (wall, CPU)")
+        for name, (w, c) in sampling_variants(replay, cfg.batch_size, rng, reps).items():
+            print(f"  {name:<56} {w * 1e3:8.3f} {c * 1e3:8.3f}")
+        print("\nreplay operations, ms/call (wall, CPU), n_step=3")
+        for name, (w, c) in replay_ops(reps).items():
+            print(f"  {name:<56} {w * 1e3:8.3f} {c * 1e3:8.3f}")
+        print("\nacting, one frame, ms/action (wall, CPU)")
+        for name, (w, c) in acting_variants(cfg, reps).items():
+            print(f"  {name:<56} {w * 1e3:8.3f} {c * 1e3:8.3f}")
+    print(f"\nload average at end: {' '.join(f'{x:.1f}' for x in os.getloadavg())}")
 
 
 if __name__ == "__main__":

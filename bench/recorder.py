@@ -7,6 +7,14 @@ and the backlog emptied within one flush interval (1 s) of the producer stopping
 wall seconds (1.0 = one core busy), for the writer thread and for the whole process (producer included).
 
     .venv/bin/python bench/recorder.py [--seconds 2] [--dir /tmp]
+
+What a recording costs: `--size FOLDER` prints a recording's MB per hour (file sizes over the recorded
+span) and, per kind of channel, its messages, payload MB and zstd MB (the payloads recompressed in 300 KB
+chunks, about what the writer's per-second chunks hold); `--mirror-formats FOLDER` encodes the recording's
+Transitions frames as the recorder's foxglove.CompressedImage mirrors in PNG and JPEG and prints bytes per
+frame (JSON message, zstd) and the JPEG error (docs/recording.md).
+
+    .venv/bin/python bench/recorder.py --size runs/<run>/recording [--mirror-formats runs/<run>/recording]
 """
 
 from __future__ import annotations
@@ -173,11 +181,89 @@ def sweep(directory: Path, name: str, payloads: list[bytes], key: str, start: fl
     return best
 
 
+def _zstd_bytes(payloads: list[bytes], chunk: int = 300_000) -> int:
+    import zstandard
+
+    total, buf = 0, bytearray()
+    for p in payloads:
+        buf += p
+        if len(buf) >= chunk:
+            total, buf = total + len(zstandard.compress(bytes(buf))), bytearray()
+    return total + (len(zstandard.compress(bytes(buf))) if buf else 0)
+
+
+def _kind(topic: str) -> str:
+    parts = topic.split("/")
+    for suffix, name in (("/image", "image mirror"), ("/plot", "plot mirror"), ("/header", "weights header")):
+        if topic.endswith(suffix):
+            return name
+    return parts[2] if len(parts) > 2 else topic
+
+
+def recording_size(folder: Path) -> None:
+    from collections import defaultdict
+
+    from facefind_common import mcaplog
+
+    files = sorted(folder.glob("*.mcap"))
+    if not files:
+        raise SystemExit(f"no *.mcap in {folder}")
+    size = sum(f.stat().st_size for f in files)
+    kinds: dict[str, list[bytes]] = defaultdict(list)
+    start = end = None
+    for f in files:
+        for m in mcaplog.iter_messages(f):
+            kinds[_kind(m.topic)].append(m.data)
+            start = m.log_time if start is None else min(start, m.log_time)
+            end = m.log_time if end is None else max(end, m.log_time)
+    span = max((end - start) / 1e9, 1e-9)
+    print(f"{folder}: {len(files)} files, {size / 1e6:.1f} MB on disk over {span:.0f} s recorded: "
+          f"{size / 1e6 / span * 3600:.0f} MB/hour")
+    for kind, payloads in sorted(kinds.items(), key=lambda kv: -sum(map(len, kv[1]))):
+        raw, packed = sum(map(len, payloads)), _zstd_bytes(payloads)
+        print(f"  {kind:<15}{len(payloads):>7} msgs {raw / 1e6:>8.1f} MB payload {packed / 1e6:>8.1f} MB zstd "
+              f"({packed / 1e6 / span * 3600:>6.0f} MB/h)")
+
+
+def mirror_formats(folder: Path) -> None:
+    import cv2
+
+    from facefind_common import mcaplog, wire
+
+    frames = [np.asarray(f) for p in sorted(folder.glob("*.mcap")) for m in mcaplog.iter_messages(p)
+              if m.schema_name == wire.Transitions.TYPE for f in wire.decode(m.data).frames]
+    if not frames:
+        raise SystemExit(f"no Transitions frames in {folder}")
+    print(f"{len(frames)} frames {frames[0].shape}: bytes per mirror frame")
+    for fmt, quality in (("png", 0), ("jpeg", 90), ("jpeg", 80)):
+        msgs = [mcaplog.foxglove_compressed_image(f, 1_700_000_000_000_000_000 + i, f"a/episode-0/step-{i}", fmt,
+                                                  quality or mcaplog.JPEG_QUALITY) for i, f in enumerate(frames)]
+        line = (f"  {fmt} q{quality or '-':<3} JSON {np.mean([len(m) for m in msgs]):6.0f} B  on disk (zstd) "
+                f"{_zstd_bytes(msgs) / len(frames):6.0f} B")
+        if fmt == "jpeg":
+            sample = frames[::10]
+            decoded = [cv2.imdecode(cv2.imencode(".jpg", f, [cv2.IMWRITE_JPEG_QUALITY, quality])[1],
+                                    cv2.IMREAD_UNCHANGED) for f in sample]
+            err = np.mean([np.abs(d.astype(int) - f).mean() for d, f in zip(decoded, sample, strict=True)])
+            psnr = np.mean([cv2.PSNR(d, f) for d, f in zip(decoded, sample, strict=True)])
+            line += f"  error {err:.2f} grey levels mean, PSNR {psnr:.1f} dB"
+        print(line)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seconds", type=float, default=2.0, help="length of each load step")
     ap.add_argument("--dir", type=Path, default=Path(tempfile.gettempdir()), help="where the files go")
+    ap.add_argument("--size", type=Path, default=None, metavar="FOLDER", help="MB per hour of a recording, by kind")
+    ap.add_argument("--mirror-formats", type=Path, default=None, metavar="FOLDER",
+                    help="PNG vs JPEG image mirrors of a recording's frames")
     args = ap.parse_args()
+    if args.size or args.mirror_formats:
+        if args.size:
+            recording_size(args.size)
+        if args.mirror_formats:
+            mirror_formats(args.mirror_formats)
+        return
 
     transitions, stats = transition_payloads(), stats_payloads()
     print(

@@ -37,13 +37,13 @@ Pitfalls of zenoh-python 1.10, each measured here:
   unreachable one only when its own *announced* lease expires. Sessions opened here announce LEASE_MS.
 - a LivelinessToken or Publisher that is garbage-collected is undeclared: keep references.
 - Publisher.matching_status is a MatchingStatus object (always truthy), not the bool the stubs say.
-- a client whose router restarts reconnects by itself and redeclares its subscriptions.
+- a client whose router restarts reconnects by itself (connect/retry) and redeclares its subscriptions,
+  publishers, queryables, liveliness tokens and liveliness subscribers: nothing to do in the services.
 - payloads: ZBytes has no buffer protocol; sample.payload.to_bytes() copies (about 7 us for 150 kB).
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import queue
 import re
@@ -53,6 +53,7 @@ import time
 from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import zenoh
@@ -167,10 +168,11 @@ def wait_for_subscribers(publisher: zenoh.Publisher, timeout: float) -> bool:
 
 def session_config(mode: str = "peer", connect: Iterable[str] = (), listen: Iterable[str] = (),
                    scouting: bool = False, extra: dict[str, Any] | None = None, *, lease_ms: int = LEASE_MS,
-                   connect_timeout_s: float = CONNECT_TIMEOUT_S) -> zenoh.Config:
+                   connect_timeout_s: float = CONNECT_TIMEOUT_S, config_file: str | None = None) -> zenoh.Config:
     """A zenoh.Config with explicit endpoints. Multicast scouting is off unless asked for, and `listen` is
     always set (the peer default listens on every interface). `extra` maps config paths to values, e.g.
-    {"transport/shared_memory/enabled": False}."""
+    {"transport/shared_memory/enabled": False}. `config_file`: a zenohd-style json5 file to start from (the
+    router's auth and access control, facefind_common/transport/auth.py); the settings here go on top."""
     if mode not in MODES:
         raise ValueError(f"mode {mode!r} not one of {MODES}")
     connect, listen = list(connect), list(listen)
@@ -178,7 +180,7 @@ def session_config(mode: str = "peer", connect: Iterable[str] = (), listen: Iter
         raise ValueError("a router needs a listen endpoint, e.g. tcp/127.0.0.1:7447")
     if mode == "client" and not connect:
         raise ValueError("a client needs a connect endpoint (its router)")
-    config = zenoh.Config()
+    config = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
     settings: dict[str, Any] = {
         "mode": mode,
         "connect/endpoints": connect,
@@ -191,6 +193,10 @@ def session_config(mode: str = "peer", connect: Iterable[str] = (), listen: Iter
         settings["scouting/delay"] = 0  # open() otherwise waits 500 ms for scouting answers
     if mode == "client":
         settings["connect/timeout_ms"] = int(connect_timeout_s * 1000)
+        # After its router is lost a client retries every period (1 s doubling to 4 s by default: up to 4 s
+        # after the router is back); 250 ms doubling to 1 s here. The retry object goes in whole: its
+        # sub-keys are "unknown key" to insert_json5 in 1.10.
+        settings["connect/retry"] = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
     settings.update(extra or {})
     for path, value in settings.items():
         config.insert_json5(path, json.dumps(value))
@@ -199,23 +205,34 @@ def session_config(mode: str = "peer", connect: Iterable[str] = (), listen: Iter
 
 def open_session(mode: str = "peer", connect: Iterable[str] = (), listen: Iterable[str] = (),
                  scouting: bool = False, extra: dict[str, Any] | None = None, *, lease_ms: int = LEASE_MS,
-                 connect_timeout_s: float = CONNECT_TIMEOUT_S) -> zenoh.Session:
+                 connect_timeout_s: float = CONNECT_TIMEOUT_S, role: str | None = None,
+                 config_file: str | None = None) -> zenoh.Session:
     """Opens a session (see session_config). Use it as a context manager: `with open_session(...) as s:`.
 
-    Do not fork a process that holds an open session; start children with multiprocessing "spawn".
+    `role` (learner, actor, bridge, evaluator, recorder, operator): with a secrets folder configured
+    ($FACEFIND_SECRETS) the session logs in as that role (usrpwd, and its TLS client certificate when the
+    folder has one); without, nothing changes. Do not fork a process that holds an open session; start
+    children with multiprocessing "spawn".
     """
+    if role is not None:
+        from .transport.auth import client_settings
+
+        extra = {**client_settings(role), **(extra or {})}
     return zenoh.open(session_config(mode, connect, listen, scouting, extra, lease_ms=lease_ms,
-                                     connect_timeout_s=connect_timeout_s))
+                                     connect_timeout_s=connect_timeout_s, config_file=config_file))
 
 
 def run_router(listen: Iterable[str], *, stop: threading.Event | None = None, extra: dict[str, Any] | None = None,
-               lease_ms: int = LEASE_MS, on_ready: Callable[[], None] | None = None) -> None:
-    """A Python session in router mode, until `stop` is set or (in the main thread) SIGINT/SIGTERM."""
+               lease_ms: int = LEASE_MS, on_ready: Callable[[], None] | None = None,
+               config_file: str | None = None) -> None:
+    """A Python session in router mode, until `stop` is set or (in the main thread) SIGINT/SIGTERM.
+    `config_file`: a zenohd-style json5 config (e.g. `facefind secrets init`'s router.json5: auth and access
+    control); `listen` overrides its listen endpoints."""
     stop = stop or threading.Event()
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: stop.set())
-    with open_session("router", listen=listen, extra=extra, lease_ms=lease_ms):
+    with open_session("router", listen=listen, extra=extra, lease_ms=lease_ms, config_file=config_file):
         if on_ready is not None:
             on_ready()
         while not stop.wait(0.2):
@@ -357,19 +374,46 @@ class WeightsPublisher:
 
 class WeightsSubscriber:
     """Actor side: a RingChannel(1) subscription, so at most one (the newest) weights message is ever held,
-    however slowly the actor polls. `poll()` returns weights newer than the last it returned, else None."""
+    however slowly the actor polls. `poll()` returns weights newer than the last it returned, else None.
+
+    Defence in depth behind the router's access control (docs/security.md): once it follows a learner run,
+    weights of another run are taken only if the learner's liveliness token has left since that run was
+    taken (a restarted learner, whose run id `<run>.<incarnation>` is new), or if no learner token was ever
+    seen (nothing to follow). Others are refused and counted as "weights_run" in `counter` (actors' stats:
+    wire/rejected/weights_run) and in `refused_runs`."""
 
     def __init__(self, session: zenoh.Session, rig: str, *, counter: DecodeCounter | None = None):
         self.counter = counter or DecodeCounter()
         self.current: Weights | None = None
+        self.refused_runs = 0
+        self._learner_seen = False
+        self._learner_leaves = 0  # liveliness DELETEs of the learner's token seen by this subscriber
+        self._leaves_when_followed = 0
         self._sub = session.declare_subscriber(weights_key(rig), zenoh.handlers.RingChannel(1))
+        self._learner = session.liveliness().declare_subscriber(
+            alive_key(rig, "learner"), zenoh.handlers.Callback(self._on_learner, indirect=False), history=True)
+
+    def _on_learner(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            self._learner_seen = True
+        else:
+            self._learner_leaves += 1
 
     def offer(self, weights: Weights | None) -> Weights | None:
-        """Takes `weights` (e.g. from fetch_latest_weights) if newer than the current; returns it if so."""
-        if weights is not None and is_newer(weights, self.current):
-            self.current = weights
-            return weights
-        return None
+        """Takes `weights` (e.g. from fetch_latest_weights) if newer than the current and of the run it
+        follows (or of a restarted learner's new run); returns it if so."""
+        if weights is None or not is_newer(weights, self.current):
+            return None
+        if self.current is None or weights.run != self.current.run:
+            leaves = self._learner_leaves
+            if self.current is not None and self._learner_seen and leaves == self._leaves_when_followed:
+                self.refused_runs += 1
+                self.counter.count("weights_run", f"refused weights of run {weights.run!r}: following "
+                                                  f"{self.current.run!r}, whose learner has not restarted")
+                return None
+            self._leaves_when_followed = leaves
+        self.current = weights
+        return weights
 
     def poll(self) -> Weights | None:
         sample = self._sub.try_recv()
@@ -378,6 +422,7 @@ class WeightsSubscriber:
         return self.offer(self.counter.decode(sample.payload.to_bytes(), expect=Weights))
 
     def close(self) -> None:
+        self._learner.undeclare()
         self._sub.undeclare()
 
     def __enter__(self) -> WeightsSubscriber:
@@ -477,19 +522,29 @@ class Membership:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m facefind_common.bus")
+    from .ops import cliargs
+
+    parser = cliargs.ArgumentParser(prog="python -m facefind_common.bus")
     sub = parser.add_subparsers(dest="command", required=True)
     router = sub.add_parser("router", help="run a Zenoh router until SIGINT/SIGTERM")
-    router.add_argument("--listen", action="append", default=None,
+    router.add_argument("--listen", action="append", type=cliargs.endpoint, default=None,
                         help="endpoint to listen on (repeatable), default tcp/127.0.0.1:7447")
-    router.add_argument("--lease-ms", type=int, default=LEASE_MS)
+    router.add_argument("--lease-ms", type=cliargs.positive_int, default=LEASE_MS)
+    router.add_argument("-c", "--config", default=None, metavar="FILE",
+                        help="zenohd-style json5 config, e.g. the router.json5 of `facefind secrets init` (auth, "
+                             "access control); --listen overrides its endpoints")
     args = parser.parse_args(argv)
     listen = args.listen or ["tcp/127.0.0.1:7447"]
-    run_router(listen, lease_ms=args.lease_ms, on_ready=lambda: print(f"router listening on {listen}", flush=True))
+    if args.config is not None and not Path(args.config).is_file():
+        router.error(f"argument --config: {args.config}: no such file "
+                     "(facefind secrets init DIR writes DIR/router.json5)")
+    auth = " with auth and access control from " + args.config if args.config else " without authentication"
+    run_router(listen, lease_ms=args.lease_ms, config_file=args.config,
+               on_ready=lambda: print(f"router listening on {listen}{auth}", flush=True))
 
 
 if __name__ == "__main__":
     try:
         main()
-    except (WireError, ValueError, zenoh.ZError) as e:
-        raise SystemExit(f"error: {e}") from None
+    except (WireError, ValueError, zenoh.ZError) as e:  # e.g. the port is taken: one line, not a traceback
+        raise SystemExit(f"python -m facefind_common.bus router: error: {e}") from None

@@ -14,12 +14,14 @@ import dqn.py, which imports it.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import math
 import os
 import random
 import struct
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -59,8 +61,12 @@ def online_weights(path: str | Path) -> tuple[dict[str, torch.Tensor], int]:
 
 def save(directory: str | Path, learner, config: dict, counters: dict, rng: np.random.Generator) -> Path:
     """Write the learner, counters and RNG states (python, numpy `rng`, torch) to <directory>/checkpoint."""
-    path = checkpoint_path(directory)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    return write(directory, *snapshot(learner, config, counters, rng))
+
+
+def snapshot(learner, config: dict, counters: dict, rng: np.random.Generator) -> tuple[dict[str, torch.Tensor], dict]:
+    """(tensors, meta) of a checkpoint, every tensor a copy: training may go on while `write` saves them
+    (on another thread: BackgroundWriter). The replay is not in a checkpoint (a resumed learner refills it)."""
     tensors: dict[str, torch.Tensor] = {}
     for prefix, net in (("online", learner.online), ("target", learner.target)):
         for name, t in net.state_dict().items():
@@ -77,18 +83,66 @@ def save(directory: str | Path, learner, config: dict, counters: dict, rng: np.r
     py_version, py_state, py_gauss = random.getstate()
     meta = {
         "fingerprint": learner.fingerprint,
-        "config": config,
+        "config": json.loads(json.dumps(config)),  # a deep copy
         "counters": {**counters, "updates": learner.updates},
-        "optim_param_groups": opt["param_groups"],
+        "optim_param_groups": json.loads(json.dumps(opt["param_groups"])),
         "optim_state_scalars": scalars,
         "rng_python": [py_version, list(py_state), py_gauss],
         "rng_numpy": rng.bit_generator.state,
-        "tensor_sha256": _digest(tensors),
     }
+    return tensors, meta
+
+
+def write(directory: str | Path, tensors: dict[str, torch.Tensor], meta: dict) -> Path:
+    """Atomically write a `snapshot` to <directory>/checkpoint.safetensors: a temp file, fsync, rename. A
+    process killed at any moment leaves the previous checkpoint whole (and perhaps a stray .tmp)."""
+    path = checkpoint_path(directory)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    meta = {**meta, "tensor_sha256": _digest(tensors)}
     tmp = path.with_suffix(".tmp")
     safetensors.torch.save_file(tensors, str(tmp), metadata={"format": FORMAT, "meta": json.dumps(meta)})
+    with open(tmp, "rb") as f:
+        os.fsync(f.fileno())  # the data is on disk before the rename makes it the checkpoint
     os.replace(tmp, path)
     return path
+
+
+class BackgroundWriter:
+    """Writes checkpoint snapshots on a thread, one at a time, so that the update loop only pays for the
+    tensor copies (bench/checkpoint_stall.py). `submit` while a write is still running skips the new one
+    (the next one comes soon); `wait` before a final synchronous save."""
+
+    def __init__(self, directory: str | Path):
+        self.directory = Path(directory)
+        self.written = 0
+        self.skipped = 0
+        self.error: BaseException | None = None  # the last failed write's (the learner logs it, training goes on)
+        self._thread: threading.Thread | None = None
+
+    @property
+    def busy(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def submit(self, tensors: dict[str, torch.Tensor], meta: dict) -> bool:
+        if self.busy:
+            self.skipped += 1
+            return False
+        self._thread = threading.Thread(target=self._write, args=(tensors, meta), name="checkpoint", daemon=True)
+        self._thread.start()
+        return True
+
+    def _write(self, tensors: dict[str, torch.Tensor], meta: dict) -> None:
+        with contextlib.suppress(OSError, AttributeError):  # Linux: a thread has its own nice value
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 10)  # the updates go first on a busy CPU
+        try:
+            write(self.directory, tensors, meta)
+            self.written += 1
+        except OSError as e:  # a full disk must not end training; the next checkpoint tries again
+            self.error = e
+
+    def wait(self, timeout: float | None = None) -> None:
+        if self._thread is not None:
+            self._thread.join(timeout)
 
 
 def save_online(directory: str | Path, net: torch.nn.Module, updates: int, counters: dict) -> Path:
@@ -216,7 +270,7 @@ def _digest(tensors: dict[str, torch.Tensor]) -> str:
     for key in sorted(tensors):
         t = tensors[key].detach().cpu().contiguous()
         h.update(f"{key}|{t.dtype}|{tuple(t.shape)}|".encode())
-        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+        h.update(t.reshape(-1).view(torch.uint8).numpy())  # the buffer itself: no copy
     return h.hexdigest()
 
 

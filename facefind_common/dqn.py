@@ -65,11 +65,21 @@ class DQNConfig:
     progress_every_steps: int = 1_000  # [ours] env steps between on_progress calls
     torch_threads: int = 1  # [ours] bench/learner.py: 2 threads win only on an idle 2-core box, collapse 3x when shared
     seed: int = 0  # [ours]
+    # --- speed (may change on resume: the same maths, other arithmetic or memory layout) ---
+    # [ours, off] forward and loss under torch.autocast(bfloat16); weights, gradients and Adam stay fp32
+    # (master weights), Q-values and the TD target are cast back to fp32 before the loss. Acting and
+    # evaluation stay fp32. bench/learner.py, AMX CPU, batch 32: 1.38x the fp32 updates per CPU second.
+    # Off until docs/performance.md's seeds show it learns as fast per update on both rigs.
+    bf16: bool = False
+    channels_last: bool = True  # [ours] NHWC weights: 1.06x updates per CPU second at fp32 (bench/learner.py)
+    # [ours, off] torch.compile (inductor) of forward + loss; needs a C compiler. Does not pay here: 1.04x at
+    # fp32, 0.97x under bf16, after a 110-150 s compile at the first update (bench/learner.py --compile).
+    compile: bool = False
 
-    # Fields a resumed run may change: its length and its bookkeeping. Changing anything else (the
-    # objective, the optimiser, the replay) would make the resumed run a different experiment.
+    # Fields a resumed run may change: its length, its bookkeeping and how fast the arithmetic runs.
+    # Changing anything else (the objective, the optimiser, the replay) would make it a different experiment.
     RESUME_MUTABLE = frozenset({"total_env_steps", "eval_every_updates", "checkpoint_every_updates",
-                                "progress_every_steps", "torch_threads"})
+                                "progress_every_steps", "torch_threads", "bf16", "channels_last", "compile"})
 
     def __post_init__(self):
         if self.loss not in ("mse", "huber"):
@@ -125,12 +135,15 @@ class DQNLearner:
 
     def __init__(self, cfg: DQNConfig, device: str | torch.device = "cpu"):
         self.cfg = cfg
-        self.device = torch.device(device)
-        # channels_last: ~+24% updates per CPU second on CPU (bench/learner.py: 13.2 -> 16.3), same values.
-        self.online = QNetwork(cfg.n_actions, cfg.dueling).to(self.device, memory_format=torch.channels_last)
+        self.device = resolve_device(device)
+        layout = torch.channels_last if cfg.channels_last else torch.contiguous_format
+        self.online = QNetwork(cfg.n_actions, cfg.dueling).to(self.device, memory_format=layout)
         self.target = copy.deepcopy(self.online).requires_grad_(False)
         self.optimizer = _adam(self.online.parameters(), cfg)
         self.updates = 0
+        # Compiled: the forward passes and the loss (and, through AOTAutograd, their backward). The modules
+        # themselves stay plain, so state_dict keys, fingerprints and checkpoints do not change with the flag.
+        self._forward_loss = torch.compile(self._forward_loss_eager) if cfg.compile else self._forward_loss_eager
 
     @property
     def fingerprint(self) -> str:
@@ -156,23 +169,7 @@ class DQNLearner:
                        next_obs: torch.Tensor, discount: torch.Tensor, is_weights: torch.Tensor) -> dict:
         """The update on tensors already on the device. discount = gamma^n' * (1 - terminated):
         target = r + discount * max_a' Q_target(s', a'); truncated windows keep their discount (bootstrap)."""
-        with torch.no_grad():
-            q_next_all = self.target(next_obs)
-            if self.cfg.double_dqn:
-                best = self.online(next_obs).argmax(dim=1, keepdim=True)
-                q_next = q_next_all.gather(1, best).squeeze(1)
-            else:
-                q_next = q_next_all.max(dim=1).values
-            target = rewards + discount * q_next
-
-        q_all = self.online(obs)
-        q = q_all.gather(1, actions.unsqueeze(1)).squeeze(1)
-        td = q - target
-        # Huber: 0.5 td^2 inside |td| <= 1, linear outside (Mnih 2015's clipped error derivative).
-        huber = self.cfg.loss == "huber"
-        per_sample = F.smooth_l1_loss(q, target, reduction="none", beta=1.0) if huber else td.square()
-        loss = (is_weights * per_sample).mean()
-
+        loss, q_all, td = self._forward_loss(obs, actions, rewards, next_obs, discount, is_weights)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         grad_norm = float("nan")
@@ -186,6 +183,25 @@ class DQNLearner:
                 "grad_norm": grad_norm,
                 "td_abs": td.detach().abs().cpu().numpy()}
 
+    def _forward_loss_eager(self, obs, actions, rewards, next_obs, discount, is_weights):
+        """(loss, Q(s, .), TD errors), all fp32: under bf16 only the network passes run in bfloat16."""
+        with torch.autocast(self.device.type, torch.bfloat16, enabled=self.cfg.bf16):
+            with torch.no_grad():
+                q_next_all = self.target(next_obs).float()
+                if self.cfg.double_dqn:
+                    best = self.online(next_obs).argmax(dim=1, keepdim=True)
+                    q_next = q_next_all.gather(1, best).squeeze(1)
+                else:
+                    q_next = q_next_all.max(dim=1).values
+                target = rewards + discount * q_next
+            q_all = self.online(obs).float()
+        q = q_all.gather(1, actions.unsqueeze(1)).squeeze(1)
+        td = q - target
+        # Huber: 0.5 td^2 inside |td| <= 1, linear outside (Mnih 2015's clipped error derivative).
+        huber = self.cfg.loss == "huber"
+        per_sample = F.smooth_l1_loss(q, target, reduction="none", beta=1.0) if huber else td.square()
+        return (is_weights * per_sample).mean(), q_all, td
+
     def sync_target(self) -> None:
         self.target.load_state_dict(self.online.state_dict())
 
@@ -198,6 +214,30 @@ class DQNLearner:
         """Greedy actions (N,) for a batch of uint8 frames."""
         with torch.inference_mode():
             return self.online(_as_tensor(obs, self.device)).argmax(dim=1).cpu().numpy()
+
+
+DEVICES = ("cpu", "cuda", "mps")
+
+
+class DeviceUnavailable(ValueError):
+    """The requested torch device does not exist on this machine (CLIs turn it into exit status 2)."""
+
+
+def resolve_device(device: str | torch.device) -> torch.device:
+    """torch.device for 'cpu', 'cuda', 'cuda:N' or 'mps', or DeviceUnavailable saying why not."""
+    try:
+        d = torch.device(device)
+    except RuntimeError:
+        d = None
+    if d is None or d.type not in DEVICES:
+        raise DeviceUnavailable(f"device {str(device)!r}: expected one of {', '.join(DEVICES)}")
+    if d.type == "cuda" and not torch.cuda.is_available():
+        raise DeviceUnavailable(f"device {str(device)!r}: this torch ({torch.__version__}) sees no CUDA GPU")
+    if d.type == "cuda" and d.index is not None and d.index >= torch.cuda.device_count():
+        raise DeviceUnavailable(f"device {str(device)!r}: only {torch.cuda.device_count()} CUDA device(s)")
+    if d.type == "mps" and not torch.backends.mps.is_available():
+        raise DeviceUnavailable(f"device {str(device)!r}: MPS (Apple GPU) is not available here")
+    return d
 
 
 def _adam(params, cfg: DQNConfig) -> torch.optim.Adam:
@@ -233,8 +273,11 @@ class TrainResult:
 
 def train(env, cfg: DQNConfig, *, eval_fn: EvalFn | None = None, on_progress: ProgressFn | None = None,
           checkpoint_dir: str | Path | None = None, resume: bool = False,
-          device: str | torch.device = "cpu", stop: Callable[[], bool] | None = None) -> TrainResult:
+          device: str | torch.device = "cpu", stop: Callable[[], bool] | None = None,
+          init: dict[str, torch.Tensor] | None = None) -> TrainResult:
     """Train a DQN on a Gymnasium env that follows the facefind env contract.
+
+    init: online-network tensors to start from (fine-tuning, e.g. pretrained weights); ignored on resume.
 
     eval_fn(learner) -> dict is called every eval_every_updates updates and at the end; each result (with
     "updates" and "env_steps" added) goes to on_progress as stats["eval"] and into TrainResult.evals.
@@ -249,6 +292,9 @@ def train(env, cfg: DQNConfig, *, eval_fn: EvalFn | None = None, on_progress: Pr
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     learner = DQNLearner(cfg, device)
+    if init is not None and not resume:
+        learner.online.load_state_dict(init)  # casts (pretrained weights ship as fp16)
+        learner.target.load_state_dict(learner.online.state_dict())
     replay = make_replay(cfg)
     counters = {"env_steps": 0, "episodes": 0}
     if resume:

@@ -87,8 +87,13 @@ class LiveWorld:
 
     def __init__(self, rig: str, persons: tuple[int, ...] = (0,), variant: int = 0, tau: float = TAU,
                  detector: DetectorConfig | None = None, fine_tilt: bool = False,
-                 width: int | None = None, height: int | None = None, cache_size: int = 200_000):
+                 width: int | None = None, height: int | None = None, cache_size: int = 200_000,
+                 randomise=None, seed: int = 0):
         self.rig_name = rig
+        # Domain randomisation (sim/randomise.py): a fresh draw per scene every episode (new_episode).
+        self.randomise = randomise if randomise is not None and randomise.active else None
+        self._draws: dict[int, object] = {}
+        self._rng = np.random.default_rng(seed)
         self.grid = grid_for(rig, fine_tilt)
         self.steps = self.grid.action_steps()
         self.table = self.grid.neighbour_table(self.steps)
@@ -112,8 +117,29 @@ class LiveWorld:
             from . import sim
 
             s = self.scenes[scene]
-            self._rigs[scene] = sim.make_rig(self.rig_name, s["person"], s["variant"], *self._size)
+            draw = self.draw(scene) if self.randomise is not None and self.randomise.changes_scene else None
+            self._rigs[scene] = sim.make_rig(self.rig_name, s["person"], s["variant"], *self._size, draw=draw)
         return self._rigs[scene]
+
+    def draw(self, scene: int):
+        """This episode's randomisation of a scene (drawn on first use)."""
+        from .sim.randomise import scene_draw
+
+        if scene not in self._draws:
+            self._draws[scene] = scene_draw(self.randomise, self._rng)
+        return self._draws[scene]
+
+    def new_episode(self) -> None:
+        """Forget the draws (and what was rendered with them): the next episode sees a new room and camera.
+        A no-op without randomisation, so the fixed scenes keep their render cache."""
+        if self.randomise is None:
+            return
+        self._draws.clear()
+        self._cache.clear()
+        if self.randomise.changes_scene:
+            for r in self._rigs.values():
+                r.close()
+            self._rigs.clear()
 
     def observe(self, scene: int, flat: int):
         key = (scene, flat)
@@ -122,9 +148,14 @@ class LiveWorld:
             return hit
         frame = self.rig(scene).render(self.grid.pose(self.grid.unflat(flat)))
         self.renders += 1
-        self.frame_size = (frame.rgb.shape[1], frame.rgb.shape[0])
-        det = self.detector.detect(frame.rgb)
-        out = (to_state(frame.rgb), None if det is None else det.ratio, int(frame.parts),
+        rgb = frame.rgb
+        if self.randomise is not None:  # the camera's side: exposure, gamma, blur, noise, JPEG
+            from .sim.randomise import apply_image
+
+            rgb = apply_image(rgb, self.draw(scene), self._rng)
+        self.frame_size = (rgb.shape[1], rgb.shape[0])
+        det = self.detector.detect(rgb)
+        out = (to_state(rgb), None if det is None else det.ratio, int(frame.parts),
                None if det is None else det.box)
         if len(self._cache) >= self._cache_size:
             self._cache.clear()  # simple bound; a full grid of all scenes fits well below it
@@ -197,6 +228,7 @@ class FaceFindEnv(gym.Env):
             ids = self._train_starts()
             self.scene, self.flat = divmod(int(ids[self.np_random.integers(len(ids))]), self._n)
         else:
+            self.world.new_episode()
             self.scene, self.flat = self._sample_live_start(options.get("split", "train"))
         self.t = 0
         return self._observation(), self._info(False)
@@ -279,27 +311,52 @@ def faces_array(faces) -> np.ndarray:
     return np.asarray([f if f is not None else (np.nan,) * 4 for f in faces], np.float32).reshape(-1, 4)
 
 
+def select_scenes(data: ds.CaptureData, persons: list[int] | None = None,
+                  variants: list[int] | None = None) -> list[int]:
+    """Scene indices of a capture showing one of `persons` in one of `variants` (None: any). Every requested
+    person must be there in every requested variant: an evaluation missing a scene would mislabel itself."""
+    scenes = [(s["person"], s.get("variant", 0)) for s in data.meta["scenes"]]
+    keep = [i for i, (p, v) in enumerate(scenes)
+            if (persons is None or p in set(persons)) and (variants is None or v in set(variants))]
+    have = {scenes[i] for i in keep}
+    want_p = sorted(set(persons)) if persons is not None else sorted({p for p, _ in scenes})
+    missing = [f"person {p}" + ("" if variants is None else f" variant {v}")
+               for p in want_p for v in (sorted(set(variants)) if variants is not None else [None])
+               if not any(q == p and (v is None or w == v) for q, w in have)]
+    if missing or not keep:
+        raise ds.DatasetError(f"{data.path}: {', '.join(missing) or 'no scene'} not in this capture "
+                              f"(its scenes, as (person, variant): {sorted(set(scenes))})")
+    return keep
+
+
 def make_replay_env(dataset: str | Path | ds.CaptureData, rig: str | None = None, scenes: list[int] | None = None,
-                    persons: list[int] | None = None, **kwargs) -> FaceFindEnv:
-    """A replay env over a capture. `persons` selects scenes by person id (train on A, evaluate on B)."""
+                    persons: list[int] | None = None, variants: list[int] | None = None,
+                    augment=None, **kwargs) -> FaceFindEnv:
+    """A replay env over a capture. `persons` and `variants` select scenes (train on A, evaluate on B; the
+    paper's PTZ protocol trains on one image set of each person and tests on the other). `augment`
+    (rl.augment.AugmentConfig) perturbs the 84x84 states it returns; rewards stay the capture's."""
     data = dataset if isinstance(dataset, ds.CaptureData) else ds.load(dataset)
     if rig is not None and data.meta["rig"] != rig:
         raise ds.DatasetError(f"{data.path}: a {data.meta['rig']!r} capture cannot feed a {rig!r} env")
-    if persons is not None:
-        wanted = set(persons)
-        scenes = [i for i, s in enumerate(data.meta["scenes"]) if s["person"] in wanted]
-        missing = wanted - {data.meta["scenes"][i]["person"] for i in scenes}
-        if missing:
-            raise ds.DatasetError(f"{data.path}: persons {sorted(missing)} are not in this capture")
+    if persons is not None or variants is not None:
+        scenes = select_scenes(data, persons, variants)
     tau = kwargs.pop("tau", TAU)
-    return FaceFindEnv(ReplayWorld(data, tau=tau, scenes=scenes), tau=tau, **kwargs)
+    env = FaceFindEnv(ReplayWorld(data, tau=tau, scenes=scenes), tau=tau, **kwargs)
+    if augment is not None and augment.active:
+        from .rl.augment import AugmentedObservations
+
+        return AugmentedObservations(env, augment)
+    return env
 
 
 def make_sim_env(rig: str = "arm", persons: tuple[int, ...] = (0,), variant: int = 0, *, fine_tilt: bool = False,
                  width: int | None = None, height: int | None = None, detector: DetectorConfig | None = None,
-                 **kwargs) -> FaceFindEnv:
+                 randomise=None, seed: int = 0, **kwargs) -> FaceFindEnv:
+    """A live-sim env; `randomise` (sim.randomise.Randomisation) draws each episode's light, room, camera
+    and pose jitter, and post-processes its frames before the detector sees them."""
     tau = kwargs.pop("tau", TAU)
-    world = LiveWorld(rig, tuple(persons), variant, tau, detector, fine_tilt, width, height)
+    world = LiveWorld(rig, tuple(persons), variant, tau, detector, fine_tilt, width, height,
+                      randomise=randomise, seed=seed)
     return FaceFindEnv(world, tau=tau, **kwargs)
 
 

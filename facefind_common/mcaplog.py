@@ -5,12 +5,14 @@ received (message encoding "msgpack"), one `jsonschema` schema per wire message 
 thread drains a bounded queue, so a slow disk never pushes back on the bus: when the queue is full the message
 is dropped and counted per topic, and the counts go into the file (channel `facefind/recorder/drops` and the
 `facefind.drops` metadata record). Every `flush_interval_s` the open chunk is closed and the file flushed, so
-a SIGKILL loses at most that much. Files rotate by size and by duration: `<prefix>-0000.mcap`, `-0001`, ...
+a SIGKILL loses at most that much. Files rotate by size and by duration: `<prefix>-0000.mcap`, `-0001`, ...;
+a writer started on a prefix that already has files goes on after the highest number (a cut file is never
+overwritten), and with `max_total_bytes` it deletes the prefix's oldest finished files, never the open one.
 
 A payload that is not a msgpack map whose "t" names one of the given schemas is still recorded, on a channel
 of schema "bytes" and message encoding "application/octet-stream" (channels are per (topic, schema), so such a
 topic may have two). Camera frames, stats and events can be mirrored as JSON for Foxglove (write_image,
-write_stats, write_event).
+write_stats, write_event); the recorder's weights headers are JSON too (WEIGHTS_HEADER_SCHEMA).
 
 Readers (`summarize`, `iter_messages`, `recover`) walk the file front to back with mcap's StreamReader and
 stop cleanly at the first incomplete record, so they work on files whose writer was killed.
@@ -21,11 +23,13 @@ Times are nanoseconds since the Unix epoch: log_time = receive time, publish_tim
 from __future__ import annotations
 
 import base64
+import glob
 import io
 import json
 import logging
 import math
 import os
+import re
 import threading
 import time
 from collections import defaultdict, deque
@@ -112,8 +116,33 @@ DROPS_SCHEMA: dict[str, Any] = {
     "required": ["total", "by_topic"],
 }
 
+# The header of a weights message whose tensors the recorder did not keep (and, for a complete list of the
+# versions that went out, of every other one too): see services/recorder (weights slimming).
+WEIGHTS_HEADER_SCHEMA_NAME = "facefind.WeightsHeader"
+WEIGHTS_HEADER_SCHEMA: dict[str, Any] = {
+    "title": WEIGHTS_HEADER_SCHEMA_NAME,
+    "description": "The header of one Weights message on the bus; tensors_recorded: its full bytes are in the "
+                   "recording too (on the weights key itself)",
+    "type": "object",
+    "properties": {
+        "version": {"type": "integer"},
+        "run": {"type": "string"},
+        "arch": {"type": "string"},
+        "dtype": {"type": "string"},
+        "epsilon": {"anyOf": [{"type": "number"}, {"type": "null"}]},
+        "ts": {"type": "integer", "description": "sent, ns since epoch"},
+        "sha256": {"type": "string", "pattern": "^[0-9a-f]{64}$", "description": "SHA-256 of the tensors bytes"},
+        "tensor_bytes": {"type": "integer", "minimum": 0},
+        "payload_bytes": {"type": "integer", "minimum": 0},
+        "tensors_recorded": {"type": "boolean"},
+    },
+    "required": ["version", "run", "arch", "dtype", "epsilon", "ts", "sha256", "tensor_bytes", "payload_bytes",
+                 "tensors_recorded"],
+}
+
 _BUILTIN_JSON_SCHEMAS = {
     FOXGLOVE_COMPRESSED_IMAGE: _json_schema(FOXGLOVE_COMPRESSED_IMAGE_SCHEMA),
+    WEIGHTS_HEADER_SCHEMA_NAME: _json_schema(WEIGHTS_HEADER_SCHEMA),
     STATS_SCHEMA_NAME: _json_schema(STATS_SCHEMA),
     EVENT_SCHEMA_NAME: _json_schema(EVENT_SCHEMA),
     DROPS_SCHEMA_NAME: _json_schema(DROPS_SCHEMA),
@@ -158,8 +187,12 @@ def peek_type_and_ts(payload: bytes) -> tuple[str | None, int | None]:
     return msg_type, ts
 
 
-def foxglove_compressed_image(frame: np.ndarray, ts_ns: int, frame_id: str, fmt: str = "png") -> bytes:
-    """A foxglove.CompressedImage (JSON) of a uint8 frame: HxW (mono) or HxWx3 (RGB)."""
+JPEG_QUALITY = 90
+
+
+def foxglove_compressed_image(frame: np.ndarray, ts_ns: int, frame_id: str, fmt: str = "png",
+                              quality: int = JPEG_QUALITY) -> bytes:
+    """A foxglove.CompressedImage (JSON) of a uint8 frame: HxW (mono) or HxWx3 (RGB); `quality` for JPEG."""
     import cv2  # only the image mirror needs OpenCV
 
     frame = np.asarray(frame)
@@ -170,7 +203,8 @@ def foxglove_compressed_image(frame: np.ndarray, ts_ns: int, frame_id: str, fmt:
     if ts_ns < 0:
         raise ValueError(f"ts_ns must be >= 0, got {ts_ns}")
     bgr = frame if frame.ndim == 2 else np.ascontiguousarray(frame[..., ::-1])  # OpenCV encodes BGR
-    ok, encoded = cv2.imencode(".png" if fmt == "png" else ".jpg", bgr)
+    params = [cv2.IMWRITE_JPEG_QUALITY, int(quality)] if fmt == "jpeg" else []
+    ok, encoded = cv2.imencode(".png" if fmt == "png" else ".jpg", bgr, params)
     if not ok:
         raise ValueError(f"OpenCV could not encode a {frame.shape} frame as {fmt}")
     message = {
@@ -212,6 +246,10 @@ class McapLogConfig:
     queue_max_bytes: int = 512 << 20
     foxglove_mirrors: bool = True  # write_image() records foxglove.CompressedImage mirrors
     fsync: bool = False  # fsync at each flush: also survive power loss, at the cost of disk latency
+    # Retention: past this many bytes in the prefix's files, the oldest finished ones are deleted (never the
+    # open one), at each rotation and every `retention_check_s`. None: keep everything.
+    max_total_bytes: int | None = None
+    retention_check_s: float = 5.0
 
 
 class _Item(NamedTuple):
@@ -229,7 +267,9 @@ _STOP = object()
 class McapLogWriter:
     """Records bus messages to MCAP files `<path_prefix>-NNNN.mcap` without ever blocking the caller.
 
-    `schemas` maps a wire message type ("t") to its JSON Schema (dict, str or bytes), e.g. wire.SCHEMAS.
+    Numbering goes on from the highest NNNN already in the folder, so a writer restarted on the same prefix
+    never overwrites a file (a cut one stays as it is, readable by `Scan`). `schemas` maps a wire message
+    type ("t") to its JSON Schema (dict, str or bytes), e.g. wire.SCHEMAS.
     All write methods are thread-safe, return True when the message was queued and False when it was dropped
     (queue full, or the writer closed); they never raise on bad payload bytes.
     """
@@ -261,6 +301,11 @@ class McapLogWriter:
         self._writer_cpu_s = 0.0  # set when the thread ends; stats() reads the live clock before
         self._file: _OpenFile | None = None
         self._drops_at_last_finish: dict[str, int] = {}  # a file counts the drops since the previous one ended
+        self._next_index = max((i for i, _ in sequence_files(self._prefix)), default=-1) + 1
+        self._bytes_finished = 0  # sizes of the files this writer finished
+        self._bytes_open = 0  # the open file's size at its last flush
+        self._deleted: list[tuple[Path, int]] = []  # retention: (file, bytes), oldest first
+        self._next_retention = 0.0
         self._thread = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
         self._thread.start()
 
@@ -307,6 +352,12 @@ class McapLogWriter:
             return False
         data = foxglove_compressed_image(frame, ts_ns, frame_id, fmt)
         return self.write_json(topic, data, FOXGLOVE_COMPRESSED_IMAGE, publish_ns=ts_ns, recv_ns=recv_ns)
+
+    def note_drop(self, topic: str) -> None:
+        """Counts a message on `topic` that the caller lost before handing it over (e.g. its own queue was
+        full): it goes into the drop counts and the file's drops records like the writer's own drops."""
+        with self._cond:
+            self._drops[topic] += 1
 
     def _put(self, item: _Item) -> bool:
         cfg = self.config
@@ -366,8 +417,21 @@ class McapLogWriter:
             "errors": self._errors,
             "backlog": self._accepted - self._processed,  # accepted, not yet written (bounded by the queue)
             "files": len(self._paths),
+            "bytes": self._bytes_finished + self._bytes_open,  # written by this writer (as of the last flush)
+            "deleted_files": len(self._deleted),
+            "deleted_bytes": sum(n for _, n in self._deleted),
             "writer_cpu_s": self._writer_thread_cpu_s(),
         }
+
+    @property
+    def next_index(self) -> int:
+        """The NNNN the next file will get."""
+        return self._next_index
+
+    @property
+    def deleted(self) -> list[tuple[Path, int]]:
+        """Files retention deleted so far, with their sizes, oldest first."""
+        return list(self._deleted)
 
     def _writer_thread_cpu_s(self) -> float:
         """CPU seconds the writer thread has used (read from outside the thread while it runs)."""
@@ -444,18 +508,48 @@ class McapLogWriter:
     def _current_file(self) -> _OpenFile:
         cfg = self.config
         f = self._file
+        rotated = False
         if f is not None:
             too_big = cfg.rotate_bytes is not None and f.stream.tell() >= cfg.rotate_bytes
             too_old = cfg.rotate_s is not None and time.monotonic() - f.opened_monotonic >= cfg.rotate_s
             if too_big or too_old:
                 self._finish_file()
-                f = None
+                f, rotated = None, True
         if f is None:
-            path = self._prefix.with_name(f"{self._prefix.name}-{len(self._paths):04d}.mcap")
-            f = _OpenFile(path, cfg.chunk_size, self._drops_at_last_finish)
+            while True:
+                path = self._prefix.with_name(f"{self._prefix.name}-{self._next_index:04d}.mcap")
+                self._next_index += 1
+                try:
+                    f = _OpenFile(path, cfg.chunk_size, self._drops_at_last_finish)
+                    break
+                except FileExistsError:  # someone else's file under our prefix: never overwrite, take the next
+                    continue
             self._paths.append(path)
             self._file = f
+            if rotated:
+                self._enforce_retention()
         return f
+
+    def _enforce_retention(self) -> None:
+        """Deletes the oldest files of the prefix, never the open one, until the total fits the budget."""
+        limit = self.config.max_total_bytes
+        if limit is None:
+            return
+        open_path = self._file.path if self._file is not None else None
+        files = []
+        for _, path in sequence_files(self._prefix):
+            try:
+                files.append((path, path.stat().st_size))
+            except FileNotFoundError:
+                continue
+        total = sum(n for _, n in files)
+        for path, n in files:  # oldest first; the open file is the newest, so it is never reached
+            if total <= limit or path == open_path:
+                break
+            path.unlink(missing_ok=True)
+            total -= n
+            self._deleted.append((path, n))
+            log.info("retention: deleted %s (%d bytes; %d bytes left)", path, n, total)
 
     def _flush(self) -> None:
         f = self._file
@@ -467,6 +561,10 @@ class McapLogWriter:
             os.fsync(f.stream.fileno())
         f.dirty = False
         self._flushed = self._written
+        self._bytes_open = f.stream.tell()
+        if self.config.max_total_bytes is not None and time.monotonic() >= self._next_retention:
+            self._next_retention = time.monotonic() + self.config.retention_check_s
+            self._enforce_retention()
 
     def _finish_file(self) -> None:
         f, self._file = self._file, None
@@ -482,8 +580,23 @@ class McapLogWriter:
             if self.config.fsync:
                 os.fsync(f.stream.fileno())
         finally:
+            self._bytes_finished += f.stream.tell()
+            self._bytes_open = 0
             f.stream.close()
         self._flushed = self._written
+
+
+def sequence_files(path_prefix: str | os.PathLike[str]) -> list[tuple[int, Path]]:
+    """The files `<path_prefix>-NNNN.mcap` that exist, as (NNNN, path), oldest (lowest number) first."""
+    prefix = Path(path_prefix)
+    pattern = re.compile(re.escape(prefix.name) + r"-(\d{4,})\.mcap")
+    found = []
+    if prefix.parent.is_dir():
+        for path in prefix.parent.glob(f"{glob.escape(prefix.name)}-*.mcap"):
+            m = pattern.fullmatch(path.name)
+            if m:
+                found.append((int(m.group(1)), path))
+    return sorted(found)
 
 
 def _schema_data(schema: Mapping[str, Any] | str | bytes) -> bytes:
@@ -499,7 +612,7 @@ class _OpenFile:
 
     def __init__(self, path: Path, chunk_size: int, drops_before: dict[str, int]) -> None:
         self.path = path
-        self.stream = open(path, "wb")  # noqa: SIM115 - closed by McapLogWriter._finish_file
+        self.stream = open(path, "xb")  # noqa: SIM115 - closed by McapLogWriter._finish_file; never overwrites
         self.writer = Writer(self.stream, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self.writer.start(profile="", library=LIBRARY)
         self.opened_monotonic = time.monotonic()

@@ -55,9 +55,17 @@ class Child:
         return rc
 
     def tail(self, n: int = 20) -> str:
-        if not self.log_path or not self.log_path.exists():
-            return ""
-        return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-n:])
+        return log_tail(self.log_path, n)
+
+
+def log_tail(path: Path | None, n: int = 20) -> str:
+    """The last n lines of a log file ("" when there is none)."""
+    if not path or not path.exists():
+        return ""
+    with open(path, "rb") as f:  # the end only: a service's log grows for hours
+        f.seek(max(0, f.seek(0, os.SEEK_END) - 64 * 1024))
+        text = f.read().decode(errors="replace")
+    return "\n".join(text.splitlines()[-n:])
 
 
 def service_argv(module: str, *args: str) -> list[str]:

@@ -3,7 +3,10 @@
 replay: the bus messages of a recording (channels of message encoding msgpack or raw bytes; the recorder's
 JSON mirrors and events stay out) go back out on their original keys, byte for byte, in file order, with the
 original log-time gaps (`--speed k` divides them, `--speed 0`/`--fast` drops them), filtered by topic and
-time range. Each key gets a publisher with its kind's QoS (bus.QOS).
+time range. Each key gets a publisher with its kind's QoS (bus.QOS). Weights: the recorder keeps every
+version's header (facefind.WeightsHeader on `<weights key>/header`) but the tensors only at intervals, so
+replay re-publishes the versions recorded in full, skips the header-only ones, never sends a message that
+does not decode as Weights, and says which versions were which (`facefind inspect` lists them too).
 
 replay --train: training from a recording. With `--run-dir DIR` it starts its own router and a
 `services.learner` (the same command line `facefind up` runs) and replays the recording's transitions into
@@ -42,6 +45,7 @@ from . import mcaplog, wire
 from .mcaplog import GENERIC_ENCODING, LoggedMessage
 
 BUS_ENCODINGS = ("msgpack", GENERIC_ENCODING)  # what travelled on the bus; JSON channels are recorder-made
+HEADER_SUFFIX = "/header"  # <weights key>/header: the recorder's facefind.WeightsHeader records
 
 
 class ReplayError(RuntimeError):
@@ -100,10 +104,16 @@ def topic_matcher(patterns: Iterable[str]) -> Callable[[str], bool]:
     return match
 
 
+def is_weights_topic(topic: str) -> bool:
+    parts = topic.split("/")
+    return len(parts) == 3 and parts[0] == "facefind" and parts[2] == "weights"
+
+
 def bus_messages(files: list[Path], topics: Iterable[str] = (), start_s: float | None = None,
                  end_s: float | None = None) -> tuple[list[str], Callable[[], Iterator[LoggedMessage]]]:
     """(selected topics, a function iterating their messages in file order) with log time in [start, end)
-    seconds from the first file's start."""
+    seconds from the first file's start. A selected weights key brings its header records along (schema
+    facefind.WeightsHeader, JSON): not bus messages, but what says which versions went out."""
     match = topic_matcher(topics)
     selected: set[str] = set()
     origin = None
@@ -116,10 +126,13 @@ def bus_messages(files: list[Path], topics: Iterable[str] = (), start_s: float |
     start_ns = None if start_s is None else origin + int(start_s * 1e9)
     end_ns = None if end_s is None else origin + int(end_s * 1e9)
 
+    # Header records of every weights key the patterns select, also one whose tensors no file holds.
+    headers = {f"facefind/{rig}/weights{HEADER_SUFFIX}" for rig in wire.RIGS if match(f"facefind/{rig}/weights")}
+
     def messages() -> Iterator[LoggedMessage]:
         for path in files:
-            for m in mcaplog.iter_messages(path, selected, start_ns, end_ns):
-                if m.message_encoding in BUS_ENCODINGS:
+            for m in mcaplog.iter_messages(path, selected | headers, start_ns, end_ns):
+                if m.message_encoding in BUS_ENCODINGS or m.schema_name == mcaplog.WEIGHTS_HEADER_SCHEMA_NAME:
                     yield m
 
     return sorted(selected), messages
@@ -259,6 +272,60 @@ class LearnerCredit:
 
 
 @dataclass
+class WeightsVersions:
+    """What a recording holds of one weights key: every version's header, and the versions there in full."""
+
+    headers: dict[tuple[str, int], dict] = field(default_factory=dict)  # (run, version) -> header record
+    full: list[tuple[str, int]] = field(default_factory=list)  # in file order, decodable Weights
+    broken: int = 0  # full messages that do not decode as Weights (never re-published)
+
+    def take_header(self, data: bytes) -> None:
+        try:
+            h = json.loads(data)
+            self.headers[(str(h["run"]), int(h["version"]))] = h
+        except (ValueError, KeyError, TypeError):
+            self.broken += 1
+
+    def take_full(self, data: bytes) -> wire.Weights | None:
+        try:
+            msg = wire.decode(data, expect=wire.Weights)
+        except wire.WireError:
+            self.broken += 1
+            return None
+        self.full.append((msg.run, msg.version))
+        return msg
+
+    def header_only(self) -> list[tuple[str, int]]:
+        full = set(self.full)
+        return sorted(v for v in self.headers if v not in full)
+
+    def describe(self, topic: str, verb: str = "in full") -> str:
+        def versions(vs: list[tuple[str, int]]) -> str:
+            runs = {r for r, _ in vs}
+            shown = [f"{v}" if len(runs) == 1 else f"{r}:{v}" for r, v in vs[:12]]
+            return ", ".join(shown) + (f", ... ({len(vs)})" if len(vs) > 12 else "")
+
+        full = sorted(set(self.full))
+        only = self.header_only()
+        seen = len(set(self.headers) | set(full))
+        text = (f"{topic}: {seen} versions recorded; {len(full)} {verb}" + (f" ({versions(full)})" if full else "")
+                + f"; {len(only)} header-only, not re-publishable" + (f" ({versions(only)})" if only else ""))
+        return text + (f"; {self.broken} undecodable, skipped" if self.broken else "")
+
+
+def weights_in(files: list[Path]) -> dict[str, WeightsVersions]:
+    """Per weights key of the recording: its versions, from the header records and the full messages."""
+    out: dict[str, WeightsVersions] = {}
+    for path in files:
+        for m in mcaplog.iter_messages(path):  # a topic filter would not save the decompression
+            if m.schema_name == mcaplog.WEIGHTS_HEADER_SCHEMA_NAME and m.topic.endswith(HEADER_SUFFIX):
+                out.setdefault(m.topic[:-len(HEADER_SUFFIX)], WeightsVersions()).take_header(m.data)
+            elif m.message_encoding in BUS_ENCODINGS and is_weights_topic(m.topic):
+                out.setdefault(m.topic, WeightsVersions()).take_full(m.data)
+    return out
+
+
+@dataclass
 class ReplayReport:
     published: int = 0
     bytes: int = 0
@@ -266,6 +333,7 @@ class ReplayReport:
     by_topic: Counter = field(default_factory=Counter)
     topics: list[str] = field(default_factory=list)
     unmatched: list[str] = field(default_factory=list)  # topics nobody subscribed to when replay began
+    weights: dict[str, WeightsVersions] = field(default_factory=dict)  # per weights key: re-published, header-only
     wall_s: float = 0.0
     stopped: bool = False
 
@@ -313,6 +381,12 @@ def replay(session: Any, files: list[Path], *, topics: Iterable[str] = (), start
     try:
         for _ in range(loops):
             for m in paced(messages(), speed, clock=clock, sleep=sleep, stop=stop):
+                if m.schema_name == mcaplog.WEIGHTS_HEADER_SCHEMA_NAME:  # not a bus message: what went out
+                    report.weights.setdefault(m.topic[:-len(HEADER_SUFFIX)], WeightsVersions()).take_header(m.data)
+                    continue
+                if (is_weights_topic(m.topic) and m.message_encoding in BUS_ENCODINGS
+                        and report.weights.setdefault(m.topic, WeightsVersions()).take_full(m.data) is None):
+                    continue  # never send a broken Weights
                 if credit is not None and _is_transitions(m.topic):
                     try:
                         n_steps = wire.decode(m.data, expect=wire.Transitions).n_steps
@@ -355,6 +429,8 @@ def _replay_command(args: argparse.Namespace) -> int:
     import zenoh
 
     files = recording_files(args.file)
+    if not _all_mcap(files, "replay"):  # before the session: a bad file will not get better by connecting
+        return 2
     speed = 0.0 if args.fast else args.speed
     stop = threading.Event()
     previous = {}
@@ -368,6 +444,19 @@ def _replay_command(args: argparse.Namespace) -> int:
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+
+
+def _all_mcap(files: list[Path], command: str) -> bool:
+    """The files of named folders, checked as the parser checked named files (ops.cliargs.check_mcap)."""
+    from .ops.cliargs import check_mcap
+
+    for f in files:
+        try:
+            check_mcap(f)
+        except ValueError as e:
+            print(f"facefind {command}: error: {e}", file=sys.stderr)
+            return False
+    return True
 
 
 def _replay_or_train(args: argparse.Namespace, files: list[Path], speed: float | None, stop: threading.Event
@@ -422,7 +511,7 @@ def _train(args: argparse.Namespace, files: list[Path], rig: str, topics: list[s
             print(f"replay --train: router {endpoint}, learner logs in {logs}", flush=True)
         else:
             connect, mode = args.connect or ["tcp/127.0.0.1:7447"], args.mode
-        with bus.open_session(mode, connect=connect, connect_timeout_s=20) as session:
+        with bus.open_session(mode, connect=connect, connect_timeout_s=20, role="actor") as session:
             def exited() -> str | None:
                 dead = [c.name for c in children if not c.alive]
                 return f"{', '.join(dead)} exited" if dead else None
@@ -463,8 +552,8 @@ def _open(args: argparse.Namespace) -> Any:
     from . import bus
 
     if args.mode == "client":
-        return bus.open_session("client", connect=args.connect or ["tcp/127.0.0.1:7447"])
-    return bus.open_session("peer", connect=args.connect or [], listen=args.listen or [])
+        return bus.open_session("client", connect=args.connect or ["tcp/127.0.0.1:7447"], role="actor")
+    return bus.open_session("peer", connect=args.connect or [], listen=args.listen or [], role="actor")
 
 
 def _print_report(report: ReplayReport) -> None:
@@ -473,24 +562,30 @@ def _print_report(report: ReplayReport) -> None:
     if report.unmatched:
         print(f"replay: no subscriber when replay began for: {', '.join(report.unmatched[:10])}"
               + (" ..." if len(report.unmatched) > 10 else ""))
+    for topic, versions in sorted(report.weights.items()):
+        print(f"replay: weights {versions.describe(topic, 're-published in full')}")
 
 
 def _at_least_one(value: str) -> int:
-    n = int(value)
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return n
+    from .ops.cliargs import positive_int
+
+    return positive_int(value)
 
 
 def add_replay_parser(sub: Any) -> argparse.ArgumentParser:
     """Registers `facefind replay` on an argparse subparsers object."""
     r = sub.add_parser("replay", help="re-publish a recording onto Zenoh (optionally: train a learner from it)",
                        description=__doc__.split("\n\n")[1])
-    r.add_argument("file", nargs="+", type=Path, help=".mcap file(s), or a recording folder")
-    r.add_argument("--connect", action="append", default=None, help="Zenoh endpoint (default tcp/127.0.0.1:7447)")
-    r.add_argument("--listen", action="append", default=None, help="peer mode: endpoint to listen on")
+    from .ops import cliargs
+
+    r.add_argument("file", nargs="+", type=cliargs.recording, help=".mcap file(s), or a recording folder")
+    r.add_argument("--connect", action="append", type=cliargs.endpoint, default=None,
+                   help="Zenoh endpoint (default tcp/127.0.0.1:7447)")
+    r.add_argument("--listen", action="append", type=cliargs.endpoint, default=None,
+                   help="peer mode: endpoint to listen on")
     r.add_argument("--mode", choices=["client", "peer"], default="client")
-    r.add_argument("--speed", type=float, default=None, help="x k the original timing (default 1; 0: fast)")
+    r.add_argument("--speed", type=cliargs.number_in(0.0, what="a speed factor"), default=None,
+                   help="x k the original timing (default 1; 0: fast)")
     r.add_argument("--fast", action="store_true", help="as fast as possible (= --speed 0)")
     r.add_argument("--topic", action="append", default=[], help="glob or key expression (repeatable)")
     r.add_argument("--start", type=float, default=None, metavar="S", help="from S seconds after the file start")
@@ -503,8 +598,10 @@ def add_replay_parser(sub: Any) -> argparse.ArgumentParser:
     r.add_argument("--train", action="store_true", help="feed the transitions to a learner, paced by its credit")
     r.add_argument("--run-dir", type=Path, default=None, help="--train: start a router + learner on this run dir")
     r.add_argument("--rig", choices=wire.RIGS, default=None, help="--train: the rig (default: the recording's)")
-    r.add_argument("--set", action="append", metavar="KEY=VALUE", help="--train: learner DQNConfig override")
-    r.add_argument("--port", type=int, default=None, help="--train --run-dir: router port (default: a free one)")
+    r.add_argument("--set", action="append", type=cliargs.dqn_override, metavar="KEY=VALUE",
+                   help="--train: learner DQNConfig override")
+    r.add_argument("--port", type=cliargs.port, default=None,
+                   help="--train --run-dir: router port (default: a free one)")
     r.add_argument("--learner-timeout", type=float, default=60.0, metavar="S",
                    help="--train: give up when the learner is absent this long")
     r.set_defaults(func=_replay_command)
@@ -571,6 +668,11 @@ def inspect_recording(files: list[Path], buckets: int = 10) -> dict[str, Any]:
         "over_time": success_over_time(rows, min(r.log_time for r in rows), max(r.log_time for r in rows) + 1,
                                        buckets) if rows else [],
     }
+    out["weights"] = {topic: {"versions": len(set(w.headers) | set(w.full)),
+                              "full": [v for _, v in sorted(set(w.full))],
+                              "header_only": [v for _, v in w.header_only()], "undecodable": w.broken,
+                              "text": w.describe(topic)}
+                      for topic, w in sorted(weights_in(files).items())}
     return out
 
 
@@ -597,6 +699,8 @@ def format_inspection(info: dict[str, Any]) -> str:
             rate = f"{c['rate_hz']:.1f}" if c["rate_hz"] is not None else "-"
             lines.append(f"  {c['topic']:<{width}}  {str(c['schema']):<24}{c['count']:>8}{rate:>9}"
                          f"{c['bytes'] / 1e6:>9.2f}")
+    for w in info.get("weights", {}).values():
+        lines.append(f"weights {w['text']}")
     e = info["episodes"]
     if not e["count"]:
         lines.append("episodes: none recorded")
@@ -742,6 +846,8 @@ def export_episode(ep: EpisodeFrames, out_dir: Path, scale: int = 3, cols: int =
 
 def _inspect_command(args: argparse.Namespace) -> int:
     files = recording_files(args.file)
+    if not _all_mcap(files, "inspect"):
+        return 2
     if args.recover is not None:
         if len(files) != 1:
             print("facefind inspect --recover: name one file", file=sys.stderr)
@@ -772,15 +878,18 @@ def add_inspect_parser(sub: Any) -> argparse.ArgumentParser:
     """Registers `facefind inspect` on an argparse subparsers object."""
     i = sub.add_parser("inspect", help="summarise a recording; export an episode; recover a truncated file",
                        description=__doc__.split("\n\n")[3])
-    i.add_argument("file", nargs="+", type=Path, help=".mcap file(s), or a recording folder")
+    from .ops import cliargs
+
+    i.add_argument("file", nargs="+", type=cliargs.recording, help=".mcap file(s), or a recording folder")
     i.add_argument("--json", action="store_true", help="the summary as JSON")
     i.add_argument("--buckets", type=_at_least_one, default=10, help="time slices for the success rate")
     i.add_argument("--episode", type=int, default=None, help="export this episode's frames (needs --out)")
     i.add_argument("--actor", default=None, help="--episode: the actor (when several have that episode)")
     i.add_argument("--rig", choices=wire.RIGS, default=None, help="--episode: the rig")
     i.add_argument("--out", type=Path, default=None, help="--episode: output folder")
-    i.add_argument("--scale", type=int, default=3, help="--episode: upscale factor of the 84x84 frames")
-    i.add_argument("--cols", type=int, default=7, help="--episode: frames per row of the PNG strip")
+    i.add_argument("--scale", type=cliargs.positive_int, default=3,
+                   help="--episode: upscale factor of the 84x84 frames")
+    i.add_argument("--cols", type=cliargs.positive_int, default=7, help="--episode: frames per row of the PNG strip")
     i.add_argument("--recover", type=Path, default=None, metavar="OUT", help="write a finished copy to OUT")
     i.set_defaults(func=_inspect_command)
     return i

@@ -243,6 +243,7 @@ class RunData:
     segments: list[tuple[int, wire.Transitions]]
     notes: list[str] = field(default_factory=list)  # what the data did not allow
     persons: dict[str, tuple[str, bool]] = field(default_factory=dict)  # stream -> (persons, held out)
+    variants: dict[str, str] = field(default_factory=dict)  # stream -> capture variant(s) evaluated on
 
     def wall_s(self, t: int) -> float:
         return (t - (self.t0 or t)) / 1e9
@@ -261,10 +262,15 @@ class RunData:
         return "heldout" in stream or "held-out" in stream  # recordings from before EvalResult.held_out
 
     def label(self, stream: str) -> str:
-        if stream not in self.persons:
-            return stream
-        persons, held = self.persons[stream]
-        return f"{stream} ({'held-out ' if held else ''}persons {persons})"
+        """The stream's name with what it evaluated on: its persons (held out or not) and capture variant."""
+        out = stream
+        if stream in self.persons:
+            persons, held = self.persons[stream]
+            out += f" ({'held-out ' if held else ''}persons {persons})"
+        if stream in self.variants:
+            v = self.variants[stream]
+            out += f" on variant{'s' if ',' in v or '-' in v else ''} {v}"
+        return out
 
 
 def merge(files: list[FileRead], cfg: ReportConfig = ReportConfig()) -> RunData:
@@ -283,6 +289,7 @@ def merge(files: list[FileRead], cfg: ReportConfig = ReportConfig()) -> RunData:
         episodes=[e for f in files for e in f.episodes], segments=segments,
         persons={e.evaluator: (e.persons, bool(e.held_out)) for f in files for _, _, e in f.evals
                  if e.evaluator and e.persons},
+        variants={e.evaluator: e.variants for f in files for _, _, e in f.evals if e.evaluator and e.variants},
     )
     if len(rigs) > 1:
         data.notes.append(f"messages of several rigs ({dict(rigs)}) are mixed here; the figures are labelled for "
@@ -501,12 +508,13 @@ def plot_evaluation(data: RunData, path: Path, cfg: ReportConfig) -> bool:
         it = np.array([p.iteration for p in pts], float)
         color, style = _STREAM_COLORS[i % len(_STREAM_COLORS)], "-" if i == 0 else "--"
         kw = {"color": color, "linestyle": style, "marker": "o", "markersize": 3, "linewidth": 1.3}
-        ax_steps.plot(it, [p.avg_steps for p in pts], label=f"{name}: agent", **kw)
+        label = data.label(name)  # with its persons and capture variant
+        ax_steps.plot(it, [p.avg_steps for p in pts], label=f"{label}: agent", **kw)
         oracle = np.array([p.oracle_steps for p in pts])
         if np.isfinite(oracle).any():
-            ax_steps.plot(it, oracle, color=color, linestyle=":", linewidth=1.2, label=f"{name}: BFS oracle")
-        ax_reward.plot(it, [p.avg_reward for p in pts], label=name, **kw)
-        ax_success.plot(it, [p.success_rate for p in pts], label=name, **kw)
+            ax_steps.plot(it, oracle, color=color, linestyle=":", linewidth=1.2, label=f"{label}: BFS oracle")
+        ax_reward.plot(it, [p.avg_reward for p in pts], label=label, **kw)
+        ax_success.plot(it, [p.success_rate for p in pts], label=label, **kw)
         first = first_success(pts, cfg.success_level)
         if first is not None:
             ax_success.axvline(first.iteration, color=color, alpha=0.4, linewidth=0.8)
@@ -719,6 +727,8 @@ def held_out_lines(data: RunData) -> list[str]:
         pts = data.streams[name]
         final, best = pts[-1], max(pts, key=lambda p: p.success_rate)
         who = f"persons {data.persons[name][0]}" if name in data.persons else "its persons"
+        if name in data.variants:
+            who += f", capture variant {data.variants[name]}"
         out.append(f"- **Held-out persons** (`{name}`, {who}, none of them trained on): at iteration "
                    f"{final.iteration} success {_f(final.success_rate)}, average steps {_f(final.avg_steps)}, "
                    f"average reward {_f(final.avg_reward)}, oracle {_f(final.oracle_steps)}, gap {_f(final.gap)}; "
@@ -978,12 +988,17 @@ def _run(args) -> int:
 
 def add_report_parser(sub) -> argparse.ArgumentParser:
     """Registers `facefind report` on an argparse subparsers object."""
+    from .ops import cliargs
+
     r = sub.add_parser("report", help="figures (paper Figs 5-8, throughput) and report.md from a run's recording")
-    r.add_argument("run", type=Path, help="run folder with *.mcap (rotated recording-NNNN.mcap) or one MCAP file")
-    r.add_argument("--out", type=Path, default=None, help="output folder (default: the run folder)")
+    r.add_argument("run", type=cliargs.recording,
+                   help="run folder with *.mcap (rotated recording-NNNN.mcap) or one MCAP file")
+    r.add_argument("--out", type=cliargs.out_dir, default=None, help="output folder (default: the run folder)")
     r.add_argument("--watch", action="store_true", help="refresh the figures every --interval seconds (Ctrl-C)")
-    r.add_argument("--interval", type=float, default=30.0, help="--watch: seconds between refreshes")
-    r.add_argument("--episodes", type=int, default=ReportConfig.episodes, help="Fig 8: episodes to show")
+    r.add_argument("--interval", type=cliargs.positive_seconds, default=30.0,
+                   help="--watch: seconds between refreshes")
+    r.add_argument("--episodes", type=cliargs.nonnegative_int, default=ReportConfig.episodes,
+                   help="Fig 8: episodes to show")
     r.add_argument("--rig", choices=wire.RIGS, default=None, help="only this rig's messages (default: all)")
     r.set_defaults(func=_run)
     return r

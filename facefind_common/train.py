@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import signal
+import sys
 import threading
 import time
 from pathlib import Path
@@ -22,6 +23,7 @@ import numpy as np
 from . import bus, wire
 from .dqn import DQNConfig
 from .evaluate import clone_env, evaluate, probe_start_ids, probe_states
+from .rl.augment import AugmentConfig
 
 
 def parse_overrides(pairs: list[str]) -> dict:
@@ -40,16 +42,23 @@ def parse_overrides(pairs: list[str]) -> dict:
                 raise ValueError(f"--set {k}: expected true/false, got {v!r}")
             out[k] = v.lower() in ("true", "1")
         elif "int" in t and "float" not in t:
-            out[k] = int(float(v))
+            try:
+                out[k] = int(float(v))
+            except (ValueError, OverflowError):
+                raise ValueError(f"--set {k}: expected an integer, got {v!r}") from None
         elif "float" in t:
-            out[k] = None if v.lower() == "none" else float(v)
+            try:
+                out[k] = None if v.lower() == "none" and "None" in t else float(v)
+            except ValueError:
+                raise ValueError(f"--set {k}: expected a number{' or none' if 'None' in t else ''}, "
+                                 f"got {v!r}") from None
         else:
             out[k] = v
     return out
 
 
 def make_eval_fn(eval_env, episodes: int = 100, seed: int = 1234, log=None, record=None,
-                 persons: str | None = None, held_out: bool = False):
+                 persons: str | None = None, held_out: bool = False, variants: str | None = None):
     """The paper's protocol plus the Fig 7 probe Q-values, on a fixed set of held-out starts.
     `record(EvalResult)` gets the same message the distributed evaluator publishes; `persons` (as --persons
     writes them) and `held_out` (none of them trained on) label it for the report."""
@@ -68,7 +77,7 @@ def make_eval_fn(eval_env, episodes: int = 100, seed: int = 1234, log=None, reco
                                    success_rate=res.success_rate, n_episodes=res.episodes,
                                    optimality_gap=res.gap if res.gap is not None else float("nan"),
                                    q_values=q.astype("float32"), evaluator="train", persons=persons,
-                                   held_out=held_out))
+                                   held_out=held_out, variants=variants))
             # the longest searches (by the oracle) among this round's starts: from foot to head, as in Fig 8
             longest = sorted(set(res.starts), key=lambda st: (-eval_env.unwrapped.oracle_steps(st), st))
             for i, start in enumerate(longest[:EXAMPLE_EPISODES]):
@@ -118,6 +127,29 @@ def example_episode(env, learner, start: int, episode: int) -> list[wire.Message
     return [seg, stats]
 
 
+def _variants(text: str | None) -> list[int] | None:
+    """'0,1' -> [0, 1] (--variants, --eval-variant); None stays None (every variant the capture has)."""
+    from .capture import parse_persons
+
+    return list(parse_persons(text)) if text else None
+
+
+def _randomisation(saved: dict | None):
+    from .sim.randomise import Randomisation
+
+    return Randomisation(**{**saved, "jpeg_quality": tuple(saved["jpeg_quality"])}) if saved else None
+
+
+def _init_weights(spec: str | None):
+    """--init: a checkpoint (file or run folder) or pretrained:NAME to fine-tune from."""
+    if not spec:
+        return None
+    from .checkpoint import online_weights
+    from .rl.pretrained import resolve_weights
+
+    return online_weights(resolve_weights(spec))[0]
+
+
 def default_capture(rig: str, persons: tuple[int, ...], variants: tuple[int, ...] = (0,)) -> Path:
     """The capture a rig/person set needs, rendered (with a progress bar) the first time only."""
     from .capture import CaptureSpec, capture
@@ -141,9 +173,14 @@ def run(args) -> int:
     from tqdm import tqdm
 
     from .capture import format_persons, parse_persons
-    from .dqn import train
+    from .dqn import DeviceUnavailable, resolve_device, train
     from .envs import make_replay_env, make_sim_env
 
+    try:  # before any capture is rendered: a missing GPU is a usage error (exit 2)
+        device = resolve_device(getattr(args, "device", None) or "cpu")
+    except DeviceUnavailable as e:
+        print(f"facefind train: error: --device: {e}", file=sys.stderr)
+        return 2
     overrides = parse_overrides(args.set or [])
     if args.total_env_steps:
         overrides["total_env_steps"] = args.total_env_steps
@@ -155,23 +192,41 @@ def run(args) -> int:
     else:
         cfg = DQNConfig(**overrides)
         persons = parse_persons(args.persons)
+        from .sim.persons import check_training_persons
+
+        check_training_persons(persons)  # faces reserved for testing are never trained on
         eval_persons = parse_persons(args.eval_persons) if args.eval_persons else None
         env_desc = {"kind": args.env, "rig": args.rig, "persons": list(persons),
                     "eval_persons": list(eval_persons) if eval_persons else None,
-                    "dataset": str(args.dataset) if args.dataset else None}
+                    "dataset": str(args.dataset) if args.dataset else None,
+                    # the paper's PTZ protocol (4.2): train on some capture variants, test on another
+                    "variants": _variants(getattr(args, "variants", None)),
+                    "eval_variants": _variants(getattr(args, "eval_variant", None)),
+                    "eval_dataset": str(args.eval_dataset) if getattr(args, "eval_dataset", None) else None,
+                    "augment": getattr(args, "augment", None) and args.augment.to_dict(),
+                    "init": getattr(args, "init", None),
+                    "randomise": getattr(args, "randomise", None) and args.randomise.to_dict()}
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.json").write_text(json.dumps({"dqn": cfg.to_dict(), "env": env_desc}, indent=2))
 
     persons = tuple(env_desc["persons"])
     eval_persons = tuple(env_desc["eval_persons"]) if env_desc["eval_persons"] else None
     all_persons = tuple(dict.fromkeys(persons + (eval_persons or ())))
-    dataset = env_desc["dataset"] or default_capture(env_desc["rig"], all_persons)
+    variants, eval_variants = env_desc.get("variants"), env_desc.get("eval_variants") or env_desc.get("variants")
+    split = eval_variants != variants  # evaluated on another variant: its own capture, not the product
+    dataset = env_desc["dataset"] or default_capture(env_desc["rig"], persons if split else all_persons,
+                                                     tuple(variants or (0,)))
+    eval_dataset = env_desc.get("eval_dataset") or (
+        default_capture(env_desc["rig"], eval_persons or persons, tuple(eval_variants or (0,)))
+        if split and not env_desc["dataset"] else dataset)
+    augment = AugmentConfig(**env_desc["augment"]) if env_desc.get("augment") else None
     if env_desc["kind"] == "replay":
-        env = make_replay_env(dataset, persons=list(persons))
+        env = make_replay_env(dataset, persons=list(persons), variants=variants, augment=augment)
     else:
-        env = make_sim_env(env_desc["rig"], persons)
+        env = make_sim_env(env_desc["rig"], persons, (variants or [0])[0], seed=cfg.seed,
+                           randomise=_randomisation(env_desc.get("randomise")))
     # Evaluation always runs on a capture: its held-out starts are fixed and the oracle knows them.
-    eval_env = make_replay_env(dataset, persons=list(eval_persons or persons))
+    eval_env = make_replay_env(eval_dataset, persons=list(eval_persons or persons), variants=eval_variants)
 
     log = MetricsLog(run_dir / "metrics.jsonl")
     # The same messages the distributed learner and evaluator publish, so `facefind report` reads both.
@@ -190,7 +245,7 @@ def run(args) -> int:
 
     bar = tqdm(total=cfg.total_env_steps, desc="train", unit="step", dynamic_ncols=True)
     last_eval: dict = {}
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
 
     def on_progress(stats: dict) -> None:
         if "eval" in stats:
@@ -209,17 +264,21 @@ def run(args) -> int:
         if args.until_success is not None and last_eval.get("success_rate", 0) >= args.until_success:
             stop.set()
 
-    eval_fn = make_eval_fn(eval_env, log=lambda row: log({**row, "wall_s": time.perf_counter() - t0}),
+    # cpu_s: this process's CPU seconds, the time figure that holds on a shared machine (bench/speed_flags.py)
+    eval_fn = make_eval_fn(eval_env, log=lambda row: log({**row, "wall_s": time.perf_counter() - t0,
+                                                          "cpu_s": time.process_time() - c0}),
                            record=lambda msg: recording.write(topic_of(msg), msg.encode()),
                            persons=format_persons(eval_persons or persons),
-                           held_out=bool(eval_persons) and not set(eval_persons) & set(persons))
+                           held_out=bool(eval_persons) and not set(eval_persons) & set(persons),
+                           variants=format_persons({s.get("variant", 0) for s in eval_env.unwrapped.world.scenes}))
     # Reaching the level, Ctrl-C or SIGTERM end the loop the same way: final eval, checkpoint, closed files.
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     try:
         result = train(env, cfg, eval_fn=eval_fn, on_progress=on_progress, checkpoint_dir=run_dir / "checkpoint",
-                       resume=bool(args.resume), stop=stop.is_set)
+                       resume=bool(args.resume), stop=stop.is_set, init=_init_weights(env_desc.get("init")),
+                       device=device)
         final = result.evals[-1] if result.evals else {}
     finally:
         bar.close()

@@ -5,11 +5,17 @@
 Every service is its own process, started with the same command line that compose.yaml runs. The run
 folder `runs/<time>/` holds the config, the checkpoint, one log per service and the MCAP recording.
 Ctrl-C or SIGTERM stops everything; `--until-success 0.9` or `--time-budget S` stops by itself.
+
+Supervised like Compose's `restart: unless-stopped` (ops/supervise.py, docs/operations.md): a child that dies
+is restarted after a back-off (1 s doubling to 30 s); RUN/children.json has every child's pid and restarts,
+summary.json the same at the end. Exit status 0 when the run ended as asked (signal, --until-success,
+--time-budget); 1 when a child crash-looped (5 restarts within 60 s): the reason names it, with its log tail.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import signal
 import sys
 import threading
@@ -17,8 +23,11 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from . import bus, wire
-from .procs import Child, service_argv, stop_all
+from . import bus
+from .ops.status import StatusBoard
+from .ops.supervise import RestartPolicy, Supervisor
+from .procs import service_argv
+from .transport import auth
 
 
 @dataclass
@@ -28,6 +37,7 @@ class UpConfig:
     env: str = "mixed"  # mixed (ptz default: live sim + replay actors), replay, sim
     persons: str = "0"
     eval_persons: str | None = None
+    eval_variant: str | None = None  # ptz: the capture variant(s) the evaluator tests on (paper 4.2: the other)
     port: int = 7447
     run_dir: Path | None = None
     until_success: float | None = None
@@ -39,6 +49,10 @@ class UpConfig:
     dataset: Path | None = None  # a capture to use instead of rendering the default one
     epsilon: str = "linear"  # actors: linear (train's schedule) | apex (Ape-X per-actor, an extension) | a number
     seed: int | None = None  # the learner's DQNConfig.seed and the actors' --seed (None: their defaults, 0)
+    auth: bool = True  # bus credentials in RUN/secrets (docs/security.md); False (--no-auth): the router takes anyone
+    restart: RestartPolicy = field(default_factory=RestartPolicy)  # supervision (docs/operations.md)
+    camera_ports: tuple[int, int] = (52381, 8080)  # ptz: the emulator's VISCA-over-IP UDP and MJPEG HTTP ports
+    live_view_port: int | None = 8765  # the Foxglove live view's WebSocket port (docs/liveview.md); None: off
 
 
 def _actor_envs(cfg: UpConfig) -> list[str]:
@@ -48,15 +62,20 @@ def _actor_envs(cfg: UpConfig) -> list[str]:
     return [("sim" if i % 2 else "replay") for i in range(cfg.actors)]
 
 
-def commands(cfg: UpConfig, run_dir: Path, dataset: Path | None = None) -> dict[str, list[str]]:
+def commands(cfg: UpConfig, run_dir: Path, dataset: Path | None = None,
+             eval_dataset: Path | None = None) -> dict[str, list[str]]:
     """name -> argv, the same command lines as compose.yaml (with the router on loopback)."""
     endpoint = f"tcp/127.0.0.1:{cfg.port}"
     c = ["--connect", endpoint]
     rig = ["--rig", cfg.rig]
     data = ["--dataset", str(dataset)] if dataset else []
-    out = {"router": service_argv("facefind_common.bus", "router", "--listen", endpoint)}
+    secrets = run_dir / "secrets" if cfg.auth else None  # written by run() on first use
+    out = {"router": service_argv("facefind_common.bus", "router", "--listen", endpoint,
+                                  *(["-c", str(secrets / "router.json5")] if secrets else []))}
     if cfg.record:
         out["recorder"] = service_argv("services.recorder", *rig, *c, "--out", str(run_dir / "recording"))
+    if cfg.live_view_port is not None:  # ws://127.0.0.1:8765 in Foxglove or Lichtblick (docs/liveview.md)
+        out["liveview"] = service_argv("services.liveview", *rig, *c, "--port", str(cfg.live_view_port))
     seed = [] if cfg.seed is None else ["--set", f"seed={cfg.seed}"]
     out["learner"] = service_argv("services.learner", *rig, *c, "--run-dir", str(run_dir), *seed, *cfg.learner_args)
     for i, env in enumerate(_actor_envs(cfg)):
@@ -65,64 +84,25 @@ def commands(cfg: UpConfig, run_dir: Path, dataset: Path | None = None) -> dict[
                                          "--index", str(i), "--n-actors", str(cfg.actors),
                                          *([] if cfg.seed is None else ["--seed", str(cfg.seed)]),
                                          *(["--epsilon", cfg.epsilon] if cfg.epsilon != "linear" else []))
-    out["evaluator"] = service_argv("services.actor", *rig, *c, "--evaluate", "--persons", cfg.persons, *data,
+    eval_data = ["--dataset", str(eval_dataset)] if eval_dataset else data
+    out["evaluator"] = service_argv("services.actor", *rig, *c, "--evaluate", "--persons", cfg.persons, *eval_data,
                                     "--eval-every", str(cfg.eval_every),
                                     "--best-dir", str(run_dir / "checkpoint" / "best"),
-                                    *(["--eval-persons", cfg.eval_persons] if cfg.eval_persons else []))
+                                    *(["--eval-persons", cfg.eval_persons] if cfg.eval_persons else []),
+                                    *(["--eval-variant", cfg.eval_variant] if cfg.eval_variant else []))
     if cfg.rig == "ptz" and cfg.bridge:
         # The emulated EVI-D70 renders the pybullet ptz scene; 4x faster moves than the real camera.
+        # Other ports than the defaults (tests run several systems at once): the emulator's serial and raw TCP
+        # VISCA ports are then off, the bridge uses VISCA over IP.
+        udp, http = cfg.camera_ports
+        ports = ([] if cfg.camera_ports == UpConfig.camera_ports else
+                 ["--udp-port", str(udp), "--http-port", str(http), "--tcp-port", "-1", "--serial-port", "-1"])
+        camera = ([] if not ports else
+                  ["--camera", f"visca-udp://127.0.0.1:{udp}", "--video", f"http://127.0.0.1:{http}/stream.mjpg"])
         out["camera-emulator"] = service_argv("services.ptz_bridge.simcam", "--persons", cfg.persons,
-                                              "--time-scale", "0.25")
-        out["bridge"] = service_argv("services.ptz_bridge", *c, "--mode", "collect")
+                                              "--time-scale", "0.25", *ports)
+        out["bridge"] = service_argv("services.ptz_bridge", *c, "--mode", "collect", *camera)
     return out
-
-
-class StatusBoard:
-    """Listens to stats, eval and liveliness and renders one table."""
-
-    def __init__(self, session, rig: str):
-        self.counter = wire.DecodeCounter()
-        self.stats = bus.Inbox(session, bus.stats_key(rig), capacity=1024, expect=wire.Stats, counter=self.counter)
-        self.evals = bus.Inbox(session, bus.eval_key(rig), capacity=64, expect=wire.EvalResult, counter=self.counter)
-        self.members = bus.Membership(session, rig)
-        self.latest: dict[str, dict] = {}
-        self.last_eval: wire.EvalResult | None = None
-        self.eval_history: list[tuple[float, wire.EvalResult]] = []  # (monotonic time seen, result)
-
-    def poll(self) -> None:
-        for m in self.stats.drain():
-            self.latest[m.component] = m.values
-        for e in self.evals.drain():
-            self.last_eval = e
-            self.eval_history.append((time.monotonic(), e))
-
-    def render(self, elapsed: float) -> str:
-        live = self.members.live
-        lines = [f"facefind up  {elapsed:6.0f} s   live: {', '.join(sorted(live)) or '-'}",
-                 f"{'component':<16}{'rate':>12}{'epsilon':>9}{'weights':>9}{'staleness':>10}  note"]
-        learner = self.latest.get("learner", {})
-        lines.append(f"{'learner':<16}{learner.get('updates_per_s', 0):>8.0f} u/s{'':>9}"
-                     f"{learner.get('updates', 0):>9}{learner.get('staleness', 0):>10.0f}  "
-                     f"replay {learner.get('replay_size', 0)}  ratio {learner.get('replay_ratio', 0):.1f}  "
-                     f"loss {learner.get('loss', float('nan')):.4f}")
-        for name in sorted(k for k in self.latest if k.startswith(("actor", "bridge"))):
-            v = self.latest[name]
-            stale = learner.get("updates", 0) - v.get("weights_version", 0)
-            lines.append(f"{name:<16}{v.get('env_steps_per_s', 0):>8.0f} st/s{v.get('epsilon', 0):>9.3f}"
-                         f"{v.get('weights_version', -1):>9}{stale:>10}  episodes {v.get('episodes', 0)}"
-                         + ("" if name in live else "  (gone)"))
-        rec = self.latest.get("recorder")
-        if rec:
-            lines.append(f"{'recorder':<16}{rec.get('written_per_s', 0):>8.0f} m/s  dropped {rec.get('dropped', 0)}")
-        e = self.last_eval
-        lines.append("eval: none yet" if e is None else
-                     f"eval @ {e.iteration}: success {e.success_rate:.2f}  steps {e.avg_steps:.2f}  "
-                     f"reward {e.avg_reward:.2f}  gap {e.optimality_gap:.2f}")
-        return "\n".join(lines)
-
-    def close(self) -> None:
-        for x in (self.stats, self.evals, self.members):
-            x.close()
 
 
 def run(cfg: UpConfig) -> int:
@@ -131,46 +111,67 @@ def run(cfg: UpConfig) -> int:
 
     run_dir = cfg.run_dir or Path("runs") / time.strftime("%Y%m%d-%H%M%S")
     (run_dir / "logs").mkdir(parents=True, exist_ok=True)
+    secrets = run_dir / "secrets" if cfg.auth else None
+    if secrets is not None and not (secrets / "router.json5").exists():
+        auth.init_secrets(secrets)  # first use: one identity per role, the router's access control
+    child_env = {auth.ENV: str(secrets or "")}  # "": no auth, whatever the caller's environment says
     # The evaluator (and replay actors) need a capture: render it once, in the foreground, with a progress
     # bar (about a minute or two for one ptz person on 2 cores); later runs re-use it.
     persons = parse_persons(cfg.persons)
     if cfg.eval_persons:
         persons = tuple(dict.fromkeys(persons + parse_persons(cfg.eval_persons)))
     dataset = cfg.dataset or default_capture(cfg.rig, persons)
-    cmds = commands(cfg, run_dir, dataset)
+    # Another variant (the paper's test images) is its own capture of the evaluated persons only.
+    eval_dataset = None if cfg.dataset or not cfg.eval_variant else default_capture(
+        cfg.rig, parse_persons(cfg.eval_persons or cfg.persons), parse_persons(cfg.eval_variant))
+    cmds = commands(cfg, run_dir, dataset, eval_dataset)
     (run_dir / "up.json").write_text(json.dumps({"config": {k: str(v) for k, v in cfg.__dict__.items()},
                                                   "commands": cmds}, indent=2))
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    children: list[Child] = []
     interactive = sys.stdout.isatty()
+    events: list[str] = []  # the supervisor's lines, printed below the table
+    sup = Supervisor(cfg.restart, log=events.append, state_file=run_dir / "children.json")
     t0 = time.monotonic()
-    reason = "stopped"
+    reason, rc = "stopped (signal)", 0
     try:
-        children.append(Child("router", cmds["router"], run_dir / "logs" / "router.log"))
+        sup.start("router", cmds["router"], run_dir / "logs" / "router.log", env=child_env)
         time.sleep(0.5)
-        with bus.open_session("client", connect=[f"tcp/127.0.0.1:{cfg.port}"]) as session:
+        with bus.open_session("client", connect=[f"tcp/127.0.0.1:{cfg.port}"],
+                              extra=auth.client_settings("operator", secrets) if secrets else None) as session:
             board = StatusBoard(session, cfg.rig)
             for name, argv in cmds.items():
                 if name != "router":
-                    children.append(Child(name, argv, run_dir / "logs" / f"{name}.log"))
+                    sup.start(name, argv, run_dir / "logs" / f"{name}.log", env=child_env)
             print(f"facefind up: rig {cfg.rig}, run folder {run_dir}, logs in {run_dir / 'logs'}", flush=True)
+            if cfg.live_view_port is not None:
+                print(f"facefind up: live view on ws://127.0.0.1:{cfg.live_view_port} (Foxglove or Lichtblick; "
+                      "docs/liveview.md)", flush=True)
             shown = 0
-            last_print = 0.0
-            while not stop.wait(1.0):
+            last_render = last_print = -math.inf
+            while not stop.wait(0.2):  # a dead child is noticed within 0.2 s; the table redraws every second
+                sup.poll()
                 board.poll()
                 elapsed = time.monotonic() - t0
-                text = board.render(elapsed)
-                if interactive:
-                    sys.stdout.write(("\x1b[F\x1b[2K" * shown) + text + "\n")
-                    shown = text.count("\n") + 1
-                elif elapsed - last_print >= 10:
-                    print(text, flush=True)
-                    last_print = elapsed
-                dead = [c for c in children if not c.alive]
-                if any(c.name in ("router", "learner") for c in dead):
-                    reason = f"{dead[0].name} exited (rc {dead[0].proc.returncode}); its log:\n{dead[0].tail()}"
+                if events:
+                    print("\n".join(events), flush=True)
+                    events.clear()
+                    shown = 0  # the table goes below the new lines
+                if elapsed - last_render >= 1.0:
+                    last_render = elapsed
+                    text = board.render(elapsed, sup.restarts())
+                    if interactive:
+                        sys.stdout.write(("\x1b[F\x1b[2K" * shown) + text + "\n")
+                        shown = text.count("\n") + 1
+                    elif elapsed - last_print >= 10:
+                        print(text, flush=True)
+                        last_print = elapsed
+                if sup.crash_loop is not None:
+                    name, s = sup.crash_loop, sup.services[sup.crash_loop]
+                    reason, rc = (f"{name} exited (rc {s.last_rc}) {s.restarts + 1} times, "
+                                  f"{len(s.recent)} restarts within {cfg.restart.crash_loop_window_s:.0f} s: "
+                                  f"a crash loop; its log:\n{sup.tail(name)}"), 1
                     break
                 e = board.last_eval
                 if cfg.until_success is not None and e is not None and e.success_rate >= cfg.until_success:
@@ -180,15 +181,16 @@ def run(cfg: UpConfig) -> int:
                     reason = f"time budget {cfg.time_budget:.0f} s reached"
                     break
             board.poll()
-            summary = {"reason": reason, "wall_s": time.monotonic() - t0,
+            summary = {"reason": reason, "exit_status": rc, "wall_s": time.monotonic() - t0,
+                       "children": sup.summary(),
                        "evals": [{"iteration": e.iteration, "success_rate": e.success_rate, "avg_steps": e.avg_steps,
                                   "avg_reward": e.avg_reward, "gap": e.optimality_gap, "wall_s": t - t0}
                                  for t, e in board.eval_history]}
             (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
             board.close()
     finally:
-        # Services first (the learner checkpoints on SIGTERM), the router last.
-        stop_all([c for c in children if c.name != "router"], timeout=20)
-        stop_all([c for c in children if c.name == "router"], timeout=5)
-    print(f"facefind up: {reason}; run folder {run_dir}")
-    return 0
+        # Services first (the learner checkpoints on SIGTERM), the router last; nothing restarts now.
+        sup.stop_all(last=("router",), timeout=20)
+    where = f"run folder {run_dir}"
+    print(f"facefind up: {reason}; {where}" if "\n" not in reason else f"facefind up: {reason}\n({where})", flush=True)
+    return rc

@@ -711,6 +711,7 @@ class EvalResult(Message):
         "evaluator": _Str(64, ID_PATTERN, optional=True),  # component id: one stream per evaluator
         "persons": _Str(64, r"^[0-9][0-9,\-]*$", optional=True),  # evaluated on, as --persons writes them
         "held_out": _Bool(optional=True),  # True: none of `persons` was trained on
+        "variants": _Str(16, r"^[0-9][0-9,\-]*$", optional=True),  # capture variants evaluated on (ptz: 0, 1)
     }
 
     iteration: int
@@ -723,6 +724,7 @@ class EvalResult(Message):
     evaluator: str | None = None
     persons: str | None = None
     held_out: bool | None = None
+    variants: str | None = None
 
 
 @dataclass(kw_only=True, eq=False)

@@ -207,3 +207,78 @@ def test_evaluator_keeps_the_best_evaluated_weights_across_a_restart(tmp_path):
             third.close()
     with pytest.raises(ckpt.CheckpointError, match="cannot resume"):
         ckpt.load(best, DQNLearner(DQNConfig()), DQNConfig().to_dict())
+
+
+def test_actor_prints_a_progress_line_with_its_key_figures(tmp_path):
+    """`docker compose logs` shows what an actor does: steps/s, episodes, success of the last 100, epsilon,
+    weights version and, once the learner's Stats reach it, staleness (learner updates - weights version)."""
+    import io
+
+    from facefind_common.network import QNetwork
+
+    g = small_ptz_grid()
+    path = make_capture(tmp_path / "ptz.mcap", g, centred_at((1, 1), scale=1.0))
+    cfg = ActorConfig(rig="ptz", actor_id="actor-g", epsilon="1.0", max_episodes=120, seed=4, progress_every=1e-6)
+    with bus.open_session("peer", listen=[f"tcp/127.0.0.1:{free_port()}"]) as session:
+        actor = Actor(cfg, session, env=make_replay_env(path))
+        actor.progress.stream = log = io.StringIO()
+        try:
+            actor.run()  # the interval is ~0: a line on every pass of the loop
+            lines = log.getvalue().splitlines()
+            assert lines and all(line.startswith("actor-g: env_steps ") for line in lines)
+            assert "env_steps/s " in lines[-1] and "success_100 " in lines[-1] and "weights none" in lines[-1]
+            assert "staleness" not in log.getvalue()  # no learner has spoken: no staleness to show
+            figures = actor.progress_figures()
+            assert figures["episodes"] == 120 and figures["epsilon"] == 1.0 and figures["learner"] == "away"
+            assert len(actor.recent_success) == 100  # the last 100 of 120 episodes
+            assert figures["success_100"] == np.mean(actor.recent_success) and 0 < figures["success_100"] < 1
+            # the learner's Stats (on the same session: delivered locally) carry its update count
+            assert actor.policy.load(wire.Weights.from_state_dict(QNetwork().state_dict(), version=850, run="r.0"))
+            pub = bus.declare_publisher(session, bus.stats_key("ptz", "learner"))
+            pub.put(wire.Stats(component="learner", values={"updates": 900}).encode())
+            wait_until(lambda: actor.throttled() is not None and actor.learner_updates == 900, 10,
+                       "the learner's Stats to arrive")
+            assert actor.progress_figures()["staleness"] == 50
+            assert "staleness 50" in actor.progress.emit(**actor.progress_figures())
+            pub.undeclare()
+        finally:
+            actor.close()
+
+
+def test_evaluator_prints_every_evaluation_and_what_it_waits_for(tmp_path):
+    """Each evaluation is one log line when it finishes; while idle, a periodic line names the update it
+    waits for."""
+    import io
+    import threading
+
+    from facefind_common.network import QNetwork
+    from services.actor.evaluator import Evaluator
+
+    g = small_ptz_grid()
+    path = make_capture(tmp_path / "ptz.mcap", g, centred_at((1, 1), scale=1.0))
+    with bus.open_session("peer", listen=[f"tcp/127.0.0.1:{free_port()}"]) as session:
+        evaluator = Evaluator(session, "ptz", make_replay_env(path), episodes=5, eval_every=5000, persons="0",
+                              progress_every=0)  # 0: no periodic line, but evaluations still print
+        evaluator.progress.stream = log = io.StringIO()
+        try:
+            assert evaluator.idle_line()["waiting for update"] == 0 and evaluator.idle_line()["weights"] == "none"
+            assert evaluator.policy.load(wire.Weights.from_state_dict(QNetwork().state_dict(), version=5000,
+                                                                      run="r.0"))
+            evaluator.next_milestone = 10_000
+            msg = evaluator.evaluate_now()
+            line, = log.getvalue().splitlines()
+            assert line.startswith("evaluator: iteration 5000  success ")
+            for key in ("steps", "reward", "gap", "persons 0"):
+                assert f"  {key}" in line
+            assert f"success {msg.success_rate:.4f}" in line or f"success {msg.success_rate:.1f}" in line
+            evaluator.progress.every_s = 0.01
+            runner = threading.Thread(target=evaluator.run)
+            runner.start()
+            try:
+                wait_until(lambda: "waiting for update 10000" in log.getvalue(), 10, "the idle line")
+            finally:
+                evaluator.stop.set()
+                runner.join(10)
+            assert "evaluator: waiting for update 10000  weights 5000  evaluations 1" in log.getvalue()
+        finally:
+            evaluator.close()

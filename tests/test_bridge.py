@@ -11,6 +11,7 @@ import base64
 import json
 import math
 import select
+import socket
 import subprocess
 import sys
 import threading
@@ -24,7 +25,7 @@ import pytest
 import torch
 from netutil import free_port, wait_until
 
-from facefind_common import bus, wire
+from facefind_common import bus, visca, wire
 from facefind_common.envs import make_replay_env, make_sim_env
 from facefind_common.mdp import TAU
 from facefind_common.network import QNetwork
@@ -59,7 +60,7 @@ class SimCam:
     def __init__(self):
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "services.ptz_bridge.simcam", "--persons", "0", "--serial-port", "-1",
-             "--tcp-port", "-1", "--udp-port", "0", "--http-port", "0", "--size", f"{WIDTH}x{HEIGHT}",
+             "--tcp-port", "0", "--udp-port", "0", "--http-port", "0", "--size", f"{WIDTH}x{HEIGHT}",
              "--time-scale", "0.05", "--jpeg-quality", "90", "--run-for", "300"],
             cwd=REPO, stdout=subprocess.PIPE, text=True)
         ready, _, _ = select.select([self.proc.stdout], [], [], 30.0)
@@ -158,7 +159,10 @@ def test_a_malformed_camera_url_is_a_clear_error(capsys):
 
 @pytest.mark.parametrize("flags, why", [(["--epsilon", "greedy"], "--epsilon: must be apex, linear"),
                                         (["--epsilon", "1.5"], "--epsilon: must be apex, linear"),
-                                        (["--epsilon", "apex", "--index", "2", "--n-actors", "2"], "--index 2")])
+                                        (["--epsilon", "apex", "--index", "2", "--n-actors", "2"], "--index 2"),
+                                        (["--max-epsilon", "1.5"], "--max-epsilon: must be an epsilon in [0, 1]"),
+                                        (["--epsilon", "0.9"], "--epsilon 0.9 is above --max-epsilon 0.5"),
+                                        (["--progress-every", "-1"], "--progress-every")])
 def test_bad_acting_flags_are_refused_before_the_camera_is_opened(flags, why, capsys):
     """Exit 2 with the reason, at parse time: no camera is reachable at port 1, so a later failure would
     show as a camera error (or, before, as a crash at the first epsilon-greedy action)."""
@@ -282,6 +286,66 @@ def test_collect_and_find_over_zenoh(emu, router):
             for x in (transitions, episodes, stats, members, weights_pub):
                 x.close()
             learner.undeclare()
+
+
+def other_controller_moves(emu, pan: int, tilt: int) -> None:
+    """Another controller on another transport of the camera (raw VISCA over TCP, no driver): an absolute
+    pan-tilt move, waited for (ACK, then completion)."""
+    host, port = emu.urls["tcp"].removeprefix("visca-tcp://").split(":")
+    framer, got = visca.PacketFramer(), []
+    with socket.create_connection((host, int(port)), timeout=5.0) as sock:
+        sock.sendall(visca.encode(visca.AbsolutePosition(pan, tilt, 0x18, 0x17)))
+        while len(got) < 2:  # bounded by the socket timeout
+            data = sock.recv(64)
+            assert data, "the camera closed the link"
+            got.extend(framer.feed(data))
+    assert got[0][1] >> 4 == 4 and got[1][1] >> 4 == 5, [g.hex() for g in got]  # ACK, completion
+
+
+def test_every_find_starts_where_the_camera_points(emu, router):
+    """Issue 17: between finds another controller moves the camera; each find asks where it points, starts
+    there without moving it (on the grid) or moves to the nearest grid pose first (off the grid), and counts
+    its steps from that start."""
+    torch.manual_seed(5)  # the bridge's policy (no weights): the same greedy actions every run
+    with bus.open_session("client", connect=[router]) as s:
+        world = make_world(emu)
+        bridge = Bridge(ActorConfig(rig="ptz", actor_id="bridge", env="camera"), s, world)
+        try:
+            def check(reply, index, located, moved):
+                assert reply["outcome"] != "aborted", reply.get("error")
+                assert reply["start_index"] == list(index) and reply["moved_to_grid"] is moved
+                assert reply["located_pose_units"] == list(located)
+                flat = world.grid.flat(index)
+                assert tuple(reply["start_pose_units"]) == world.units[flat]
+                assert reply["start_pose"] == pytest.approx(world.poses[flat])
+                for action in reply["actions"]:  # the steps walk the grid from the start, one action each
+                    nxt = world.table[flat][action]
+                    flat = flat if nxt < 0 else nxt
+                assert reply["steps"] == len(reply["actions"]) <= 3
+                assert reply["final_index"] == list(world.grid.unflat(flat))
+                assert tuple(reply["final_pose_units"]) == world.units[flat]
+
+            moves = lambda: emu.state()["counters"].get("AbsolutePosition", 0)  # noqa: E731
+            a, b = (10, 6), (20, 30)
+            other_controller_moves(emu, *world.units[world.grid.flat(a)])
+            before = moves()
+            first = bridge.find(3)
+            check(first, a, world.units[world.grid.flat(a)], False)
+            assert moves() == before  # on the grid: no move before the episode (its steps are relative)
+            assert first["final_index"] != list(b)
+
+            other_controller_moves(emu, *world.units[world.grid.flat(b)])
+            second = bridge.find(3)
+            check(second, b, world.units[world.grid.flat(b)], False)
+
+            off = (world.units[world.grid.flat(a)][0] + 9, world.units[world.grid.flat(a)][1] - 7)
+            other_controller_moves(emu, *off)
+            before = moves()
+            third = bridge.find(3)
+            check(third, a, off, True)  # 9 and 7 units off: more than the tolerance, so to the grid first
+            assert moves() >= before + 1
+        finally:
+            bridge.close()
 
 
 # ---------------------------------------------------------------------------------------------------- sweep

@@ -9,15 +9,18 @@ driver's deadlines and the frame timeouts below.
 
 from __future__ import annotations
 
+import io
+import logging
 import time
 
 import numpy as np
 import pytest
-from netutil import free_port
+from netutil import free_port, wait_until
 
 from facefind_common import bus, wire
+from facefind_common.ops.progress import ProgressLine
 from services.actor.actor import ActorConfig
-from services.ptz_bridge.bridge import Bridge, CameraStuck, CameraWorld, WorldConfig, run_episode
+from services.ptz_bridge.bridge import Bridge, BridgeConfig, CameraStuck, CameraWorld, WorldConfig, run_episode
 from services.ptz_bridge.driver import DriverConfig, PTZCamera
 from services.ptz_bridge.emulator import CameraEmulator, EmulatorConfig, read_pose_stamp
 from services.ptz_bridge.frames import FreshConfig, Grabber, GrabberConfig
@@ -274,3 +277,116 @@ def test_an_aborted_episode_publishes_its_verified_steps_and_no_outcome(emu):
             for x in (transitions, episodes, stats):
                 x.close()
             learner.undeclare()
+
+
+# ------------------------------------------------------------------------------- the start of a find episode
+
+def test_start_here_moves_only_a_camera_off_the_grid_or_one_that_moves(emu):
+    world = make_world(emu)
+    try:
+        here = world.grid.flat(START)
+        target = world.units[here]
+        emu.core.set_pose(*target)
+        obs, located, moved = world.start_here()
+        assert (obs.flat, located, moved) == (here, target, False)
+        assert read_pose_stamp(obs.frame.rgb) == target and emu.counters.get("AbsolutePosition", 0) == 0
+
+        emu.core.set_pose(target[0] + 1, target[1] - 2)  # within the tolerance (2 units): stays where it is
+        obs, located, moved = world.start_here()
+        assert (obs.flat, obs.units, moved) == (here, (target[0] + 1, target[1] - 2), False)
+
+        emu.core.set_pose(target[0] + 5, target[1])  # off the grid by more than the tolerance: moved there
+        obs, located, moved = world.start_here()
+        assert (obs.flat, located, moved) == (here, (target[0] + 5, target[1]), True)
+        assert read_pose_stamp(obs.frame.rgb) == target and emu.counters["AbsolutePosition"] == 1
+
+        # Someone else moves the camera while the bridge looks: the second inquiry sees it, and the episode
+        # starts at the grid pose nearest to where the camera went, reached by a move.
+        elsewhere = world.grid.flat((START[0] + 3, START[1] - 2))
+        observe = world._observe
+
+        def observe_while_it_moves(*args):
+            world._observe = observe  # once
+            out = observe(*args)
+            emu.core.set_pose(world.units[elsewhere][0] + 3, world.units[elsewhere][1])
+            return out
+
+        world._observe = observe_while_it_moves
+        emu.core.set_pose(*target)
+        obs, located, moved = world.start_here()
+        assert (obs.flat, located, moved) == (elsewhere, target, True)
+        assert read_pose_stamp(obs.frame.rgb) == world.units[elsewhere]
+        assert world.counters["moved_while_located"] == 1 and world.counters["moves_to_grid"] == 2
+    finally:
+        world.close()
+
+
+# ------------------------------------------------------------------------ epsilon ceiling and progress line
+
+@pytest.fixture
+def bridge_on_bus(emu):
+    """A bridge on a router of its own, and a test session beside it."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with bus.open_session("router", listen=[endpoint]), \
+            bus.open_session("client", connect=[endpoint]) as test, \
+            bus.open_session("client", connect=[endpoint]) as session:
+        cfg = ActorConfig(rig="ptz", actor_id="bridge", env="camera", seed=3)
+        bridge = Bridge(cfg, session, make_world(emu), BridgeConfig(max_epsilon=0.5))
+        try:
+            yield bridge, test
+        finally:
+            bridge.close()
+
+
+def _weights(bridge, version: int, epsilon: float) -> wire.Weights:
+    return wire.Weights.from_state_dict(bridge.policy.net.state_dict(), version=version, run="r", epsilon=epsilon)
+
+
+def test_epsilon_from_the_bus_above_the_ceiling_is_clamped_counted_and_logged(bridge_on_bus, caplog):
+    bridge, _ = bridge_on_bus
+    assert bridge.policy.load(_weights(bridge, 3, 1.0))  # what Weights.epsilon carries (learner or not)
+    obs = bridge.world.reset(bridge.world.grid.flat(START))
+    greedy = bridge.choose_greedy(obs)[0]
+    with caplog.at_level(logging.WARNING, logger="services.ptz_bridge.bridge"):
+        actions = [bridge.choose_epsilon_greedy(obs)[0] for _ in range(400)]
+    # epsilon 0.5: the greedy action 0.5 + 0.5 / 8 = 56 % of the time; at 1.0 it would be 12.5 %
+    assert 0.45 < actions.count(greedy) / len(actions) < 0.68
+    assert bridge.epsilon() == (0.5, True)
+    stats = bridge.stats(0.0)
+    assert (stats["epsilon"], stats["epsilon_asked"], stats["max_epsilon"]) == (0.5, 1.0, 0.5)
+    assert stats["epsilon_clamped_actions"] == 400 and stats["epsilon_clamped_versions"] == 1
+    warnings = [r for r in caplog.records if "above the bridge's ceiling" in r.getMessage()]
+    assert len(warnings) == 1  # once per weights version, not once per action
+
+    assert bridge.policy.load(_weights(bridge, 4, 0.2))  # below the ceiling: taken as it is
+    bridge.choose_epsilon_greedy(obs)
+    assert bridge.epsilon() == (0.2, False) and bridge.epsilon_clamped_actions == 400
+
+
+def test_the_progress_line_has_the_bridges_figures(bridge_on_bus):
+    bridge, test = bridge_on_bus
+    out = io.StringIO()
+    bridge.progress = ProgressLine("bridge", every_s=0.01, stream=out)
+    bridge.policy.load(_weights(bridge, 3, 0.9))
+    pub = bus.declare_publisher(test, bus.stats_key("ptz", "learner"))
+
+    def learner_at_update_10() -> bool:  # published until the bridge's subscription has it
+        pub.put(wire.Stats(component="learner", values={"updates": 10}).encode())
+        return bridge.progress_figures().get("staleness") == 7  # learner updates - acted-with version
+
+    wait_until(learner_at_update_10, 5, "the learner's Stats")
+    ep = run_episode(bridge.world, scripted([4, 4, 4]), bridge.world.reset(bridge.world.grid.flat(START)))
+    bridge.record(ep)  # out of range after 3 steps: a failure
+    wait_until(lambda: bridge.progress.due(), 1, "the progress interval")
+    bridge.maybe_publish_stats()
+    line = out.getvalue().strip().splitlines()[-1]
+    units = bridge.world.obs.units
+    for part in ("bridge: env_steps 3", "env_steps/s ", "episodes 1", "success_100 0.0", "epsilon 0.5000",
+                 "weights 3", "staleness 7", "epsilon_clamped 0", f"pan {units[0]}", f"tilt {units[1]}"):
+        assert part in line, (part, line)
+
+    bridge.greedy_only = True  # find mode (run_find): finds and their success, no epsilon
+    assert bridge.find(2)["outcome"] in ("success", "failure")
+    figures = bridge.progress_figures()
+    assert figures["epsilon"] == "greedy" and figures["finds"] == 1 and "epsilon_clamped" not in figures
+    assert figures["find_success_100"] in (0.0, 1.0)

@@ -154,3 +154,81 @@ def test_restored_optimiser_state_takes_the_parameter_layout(tmp_path):
     learner.update(batch(1))
     restored.update(batch(1))
     assert_same(params(restored.online), params(learner.online))
+
+
+# -- atomic writes and background checkpoints (a learner may be SIGKILLed at any moment) ----------------------
+
+def test_a_write_cut_short_leaves_the_previous_checkpoint_whole(tmp_path, monkeypatch):
+    learner = trained_learner(CFG, steps=1)
+    ckpt.save(tmp_path, learner, CFG.to_dict(), {"env_steps": 1}, np.random.default_rng())
+    before = ckpt.read(ckpt.checkpoint_path(tmp_path))[1]["counters"]
+    real_save_file = ckpt.safetensors.torch.save_file
+
+    def killed_midway(tensors, filename, metadata):
+        real_save_file(tensors, filename, metadata)
+        with open(filename, "r+b") as f:  # half of the file reached the disk, then the process died
+            f.truncate(f.seek(0, 2) // 2)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(ckpt.safetensors.torch, "save_file", killed_midway)
+    learner.update(batch(5))
+    with pytest.raises(KeyboardInterrupt):
+        ckpt.save(tmp_path, learner, CFG.to_dict(), {"env_steps": 2}, np.random.default_rng())
+    assert (tmp_path / "checkpoint.tmp").exists()  # the cut file is the temp file ...
+    assert ckpt.read(ckpt.checkpoint_path(tmp_path))[1]["counters"] == before  # ... the checkpoint is whole
+    monkeypatch.undo()
+    resumed = trained_learner(CFG, seed=3, steps=1)
+    ckpt.load(tmp_path, resumed, CFG.to_dict())  # and a stray .tmp does not stop a resume
+    assert resumed.updates == 1
+
+
+def test_sigkill_during_back_to_back_writes_never_leaves_a_broken_checkpoint(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    script = f"""
+import numpy as np, sys
+sys.path.insert(0, {str(__import__('pathlib').Path(__file__).resolve().parents[1])!r})
+from facefind_common import checkpoint as ckpt
+from facefind_common.dqn import DQNConfig, DQNLearner
+cfg = DQNConfig(target_update_period=2)
+learner, n = DQNLearner(cfg), 0
+while True:
+    n += 1
+    ckpt.save({str(tmp_path)!r}, learner, cfg.to_dict(), {{"n": n}}, np.random.default_rng())
+    print(n, flush=True)
+"""
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    try:
+        for _ in range(3):  # wait (bounded) for three whole writes, then kill it while it writes the next
+            assert proc.stdout.readline(), "the writer died"
+        time.sleep(0.01)
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+    n = ckpt.read(ckpt.checkpoint_path(tmp_path))[1]["counters"]["n"]
+    assert n >= 3
+
+
+def test_background_writer_saves_the_snapshot_not_later_updates_and_skips_while_busy(tmp_path, monkeypatch):
+    import threading
+
+    learner = trained_learner(CFG, steps=1)
+    snap = ckpt.snapshot(learner, CFG.to_dict(), {"env_steps": 7}, np.random.default_rng(0))
+    at_snapshot = params(learner.online)
+    release = threading.Event()
+    real_write = ckpt.write
+    monkeypatch.setattr(ckpt, "write", lambda *a: (release.wait(30), real_write(*a)))
+    writer = ckpt.BackgroundWriter(tmp_path)
+    assert writer.submit(*snap)
+    learner.update(batch(9))  # training goes on while the write is pending
+    assert writer.busy and not writer.submit(*snap) and writer.skipped == 1
+    release.set()
+    writer.wait(30)
+    assert writer.written == 1 and writer.error is None
+    tensors, meta = ckpt.read(ckpt.checkpoint_path(tmp_path))
+    assert meta["counters"] == {"env_steps": 7, "updates": 1}
+    assert_same({k.split("/", 1)[1]: v for k, v in tensors.items() if k.startswith("online/")}, at_snapshot)
+    assert not torch.equal(params(learner.online)[next(iter(at_snapshot))], next(iter(at_snapshot.values())))

@@ -11,6 +11,7 @@ import pytest
 from netutil import free_port
 
 from facefind_common import bus, wire
+from facefind_common import checkpoint as ckpt
 from facefind_common.procs import Child, service_argv, stop_all
 
 pytestmark = pytest.mark.timeout(280)
@@ -84,10 +85,14 @@ def test_router_learner_two_actors_learn_and_survive_kills(tmp_path):
             after = wait_for(lambda: (v := learner_update_count()) and v["updates"] > before["updates"] and v, 30)
             assert after is not None and after["actors_live"] == 1
 
-            # 3. SIGKILL the learner and restart it: it resumes from its checkpoint, versions continue.
+            # 3. SIGKILL the learner and restart it: it resumes from its checkpoint, versions continue. The
+            # checkpoints are written in the background, so the kill waits for one to be on disk.
+            ckpt_file = ckpt.checkpoint_path(run_dir / "checkpoint")
+            assert wait_for(lambda: ckpt_file.exists(), 60), [c.tail() for c in children]
             children[1].signal(signal.SIGKILL)
             assert members.wait_until(lambda live: "learner" not in live, 10)
-            checkpointed = (after["updates"] // 100) * 100
+            checkpointed = ckpt.read(ckpt_file)[1]["counters"]["updates"]
+            assert checkpointed >= 100
             start("learner", "services.learner", *conn, "--run-dir", str(run_dir), *LEARNER_ARGS)
             assert members.wait_until(lambda live: "learner" in live, 60)
             resumed = wait_for(learner_update_count, 30)

@@ -268,3 +268,124 @@ def test_best_evaluation_weights_are_kept_beside_the_latest(tmp_path):
     assert kept() == 0.9
     for k, v in used[1][1].items():
         assert torch.equal(ckpt.online_weights(tmp_path / "best")[0][k], v)
+
+
+# ---- speed flags and devices -------------------------------------------------------------------------------
+
+def test_bf16_update_changes_weights_and_keeps_fp32_master_weights():
+    torch.manual_seed(0)
+    fp32, bf16 = DQNLearner(DQNConfig()), DQNLearner(DQNConfig(bf16=True))
+    bf16.online.load_state_dict(fp32.online.state_dict())
+    bf16.sync_target()
+    fp32.sync_target()
+    before = {k: v.clone() for k, v in bf16.online.state_dict().items()}
+    batch = hand_batch()
+    a, b = fp32.update(batch), bf16.update(batch)
+    assert all(p.dtype == torch.float32 for p in bf16.online.parameters())
+    assert all(p.grad is None or p.grad.dtype == torch.float32 for p in bf16.online.parameters())
+    for state in bf16.optimizer.state.values():
+        assert state["exp_avg"].dtype == state["exp_avg_sq"].dtype == torch.float32
+    changed = [k for k, v in bf16.online.state_dict().items() if not torch.equal(v, before[k])]
+    assert len(changed) == len(before)  # every weight and bias moved
+    assert b["td_abs"].dtype == np.float32 and np.isfinite(b["loss"])
+    # the same step as fp32 up to bfloat16 rounding (8 mantissa bits) of the Q-values
+    assert b["loss"] == pytest.approx(a["loss"], rel=0.05, abs=1e-3)
+    np.testing.assert_allclose(b["td_abs"], a["td_abs"], rtol=0.05, atol=5e-3)
+    # acting stays fp32: the bf16 learner's greedy Q-values equal a plain fp32 net's with its weights
+    twin = DQNLearner(DQNConfig())
+    twin.online.load_state_dict(bf16.online.state_dict())
+    np.testing.assert_allclose(bf16.q_values(batch.obs), twin.q_values(batch.obs), rtol=1e-5, atol=1e-6)
+
+
+def test_channels_last_flag_changes_the_layout_not_the_values():
+    torch.manual_seed(0)
+    nhwc, nchw = DQNLearner(DQNConfig()), DQNLearner(DQNConfig(channels_last=False))
+    nchw.online.load_state_dict(nhwc.online.state_dict())
+    conv = nhwc.online.features[2].weight  # conv 2: 32 input channels (conv 1's single one is both layouts)
+    assert conv.is_contiguous(memory_format=torch.channels_last) and not conv.is_contiguous()
+    assert nchw.online.features[2].weight.is_contiguous()
+    obs = hand_batch().obs
+    np.testing.assert_allclose(nhwc.q_values(obs), nchw.q_values(obs), rtol=1e-4, atol=1e-5)
+    assert nhwc.fingerprint == nchw.fingerprint
+
+
+def test_speed_flags_may_change_on_resume_but_the_batch_may_not(tmp_path):
+    env = gym.make(testenv.ENV_ID)
+    small = DQNConfig(**{**FAST, "total_env_steps": 60, "learning_starts": 20, "update_every": 4})
+    fast = dataclasses.replace(small, bf16=True, channels_last=False)
+    first = train(env, fast, checkpoint_dir=tmp_path)
+    saved = {k: v.clone() for k, v in first.learner.online.state_dict().items()}
+    plain = dataclasses.replace(small, total_env_steps=100)  # fp32, channels_last
+    second = train(env, plain, checkpoint_dir=tmp_path, resume=True)
+    assert second.learner.updates > first.learner.updates
+    assert second.learner.online.features[2].weight.is_contiguous(memory_format=torch.channels_last)
+    # the resumed learner started from the bf16 run's weights: same values before its own updates
+    from facefind_common import checkpoint as ckpt
+
+    resumed = DQNLearner(dataclasses.replace(plain, total_env_steps=60))
+    first_only = tmp_path / "first"
+    ckpt.save(first_only, first.learner, fast.to_dict(), {"env_steps": 60, "episodes": 0}, np.random.default_rng(0))
+    ckpt.load(first_only, resumed, plain.to_dict(), DQNConfig.RESUME_MUTABLE, np.random.default_rng(0))
+    for k, v in saved.items():
+        assert torch.equal(resumed.online.state_dict()[k], v)
+    with pytest.raises(CheckpointError, match="batch_size"):
+        train(env, dataclasses.replace(plain, batch_size=64), checkpoint_dir=tmp_path, resume=True)
+
+
+def test_batch_128_every_4_steps_draws_the_same_samples_per_env_step():
+    env = gym.make(testenv.ENV_ID)
+    steps, starts = 300, 100
+    counts = {}
+    for batch, every in ((32, 1), (128, 4)):
+        cfg = DQNConfig(**{**FAST, "total_env_steps": steps, "learning_starts": starts, "batch_size": batch,
+                           "update_every": every})
+        r = train(env, cfg)
+        counts[batch] = r.stats["updates"] * batch
+    # both draw 32 samples per env step after the warm-up (within one update of rounding)
+    assert abs(counts[32] - counts[128]) <= 128
+    assert counts[32] == pytest.approx(32 * (steps - starts), rel=0.1)
+
+
+def test_the_learner_replay_ratio_follows_batch_over_update_every():
+    from services.learner.learner import parse_args
+
+    assert parse_args([]).replay_ratio == 32.0
+    cfg = parse_args(["--set", "batch_size=128", "--set", "update_every=4"])
+    assert cfg.replay_ratio == 32.0 and cfg.dqn.batch_size == 128
+    assert parse_args(["--set", "update_every=2"]).replay_ratio == 16.0
+    assert parse_args(["--replay-ratio", "8", "--set", "batch_size=128"]).replay_ratio == 8.0  # explicit wins
+    assert parse_args(["--device", "cpu"]).device == "cpu"
+
+
+def _missing_device() -> str:
+    if not torch.cuda.is_available():
+        return "cuda"
+    if not torch.backends.mps.is_available():
+        return "mps"
+    pytest.skip("every device type is present")
+
+
+def test_an_unavailable_device_is_refused_with_exit_2(capsys):
+    import argparse
+
+    from facefind_common import train as train_cli
+    from facefind_common.dqn import DeviceUnavailable, resolve_device
+    from services.actor.actor import parse_args as actor_args
+    from services.learner.learner import parse_args
+
+    missing = _missing_device()
+    for name in (missing, "tpu", "bogus:x"):
+        with pytest.raises(DeviceUnavailable, match="device"):
+            resolve_device(name)
+        for parse in (parse_args, actor_args):  # the learner; the actor and evaluator
+            with pytest.raises(SystemExit) as e:
+                parse(["--device", name])
+            assert e.value.code == 2
+            assert "--device" in capsys.readouterr().err
+    assert resolve_device("cpu") == torch.device("cpu")
+    assert actor_args(["--device", "cpu"])[0].device == "cpu"
+    # facefind train refuses before it renders a capture or makes a run folder
+    assert train_cli.run(argparse.Namespace(device=missing)) == 2
+    assert missing in capsys.readouterr().err
+    with pytest.raises(DeviceUnavailable):
+        DQNLearner(DQNConfig(), missing)

@@ -5,6 +5,7 @@ Loopback only, ephemeral ports, every wait bounded.
 
 import json
 import socket
+import threading
 import time
 import urllib.error
 import urllib.request
@@ -377,20 +378,72 @@ def test_a_failing_frame_source_does_not_stop_the_stream():
 
     def flaky(pan, tilt):
         calls["n"] += 1
-        if calls["n"] > 2:
+        if calls["n"] > 1:
             raise RuntimeError("renderer crashed")
         return np.full((120, 160, 3), 100, np.uint8)
 
-    cfg = EmulatorConfig(serial_port=None, tcp_port=None, udp_port=None, fps=60)
+    cfg = EmulatorConfig(serial_port=None, tcp_port=None, udp_port=None, fps=60, time_scale=0)
     with CameraEmulator(cfg, frame_fn=flaky) as e:
         cap = cv2.VideoCapture(e.urls["mjpeg"], cv2.CAP_FFMPEG)
         try:
+            ok, frame = cap.read()
+            assert ok and frame.shape == (120, 160, 3)
+            e.core.set_pose(64, 32)  # a new pose: the source is asked again, fails, and keeps failing
             for _ in range(6):
                 ok, frame = cap.read()
                 assert ok and frame.shape == (120, 160, 3)  # the last good frame, again
         finally:
             cap.release()
         assert e.state()["frame_errors"] >= 3
+
+
+class MjpegReader:
+    """The emulator's MJPEG stream as whole JPEGs (bytes), read with bounded timeouts."""
+
+    def __init__(self, url: str):
+        self.resp = urllib.request.urlopen(url, timeout=2.0)
+
+    def next(self) -> bytes:
+        while (line := self.resp.readline()) and not line.startswith(b"Content-Length:"):
+            pass
+        assert line, "MJPEG stream ended"
+        size = int(line.split(b":")[1])
+        self.resp.readline()  # the blank line after the part's headers
+        return self.resp.read(size)
+
+    def close(self):
+        self.resp.close()
+
+
+def test_a_still_camera_is_not_rendered_again_and_a_move_renders_once():
+    """Frames keep coming at the frame rate; the source is called for the first frame and once per pose the
+    camera arrives at (time scale 0: a move is one jump), and the held JPEG is sent in between."""
+    calls = []
+    pattern = emu_mod.TestPattern(160, 120)
+
+    def counted(pan, tilt):
+        calls.append((pan, tilt))
+        return pattern(pan, tilt)
+
+    cfg = EmulatorConfig(serial_port=None, tcp_port=None, udp_port=None, fps=60, time_scale=0, stamp_pose=True)
+    with CameraEmulator(cfg, frame_fn=counted) as e:
+        stream = MjpegReader(e.urls["mjpeg"])
+        try:
+            still = [stream.next() for _ in range(15)]
+            assert len(set(still)) == 1 and len(calls) == 1  # standing still: one render, the same bytes
+            served = e.state()["frames_served"]
+            e.core.handle(v.encode(v.AbsolutePosition(128, 64, 0x18, 0x17)), lambda reply: None)
+            for _ in range(600):  # frames still in the socket's buffers show the old pose
+                if (first := stream.next()) != still[0]:
+                    break
+            moved = [first] + [stream.next() for _ in range(15)]
+            assert len(set(moved)) == 1
+            assert read_pose_stamp(cv2.imdecode(np.frombuffer(first, np.uint8), cv2.IMREAD_COLOR)) == (128, 64)
+            state = e.state()
+            assert len(calls) == 2 and state["renders"] == 2  # the move rendered once
+            assert state["frames_served"] >= served + 15
+        finally:
+            stream.close()
 
 
 def test_default_frame_source_draws_the_pose():
@@ -433,3 +486,31 @@ def test_cli_starts_prints_urls_and_stops(capsys):
     assert urls["serial"].startswith("socket://127.0.0.1:") and urls["udp"].startswith("visca-udp://")
     assert "mjpeg" not in urls
     assert emu_mod.main(["--size", "big", "--run-for", "0"]) == 2
+
+
+def test_a_moving_camera_renders_at_most_motion_fps_and_its_arrival_at_once():
+    calls = []
+    pattern = emu_mod.TestPattern(160, 120)
+
+    def counted(pan, tilt):
+        calls.append((pan, tilt))
+        return pattern(pan, tilt)
+
+    # 800 units at full speed: 0.6 s on the camera, 1.2 s at time scale 2; 60 fps would render ~72 frames
+    cfg = EmulatorConfig(serial_port=None, tcp_port=None, udp_port=None, fps=60, motion_fps=5, time_scale=2.0,
+                         stamp_pose=True)
+    with CameraEmulator(cfg, frame_fn=counted) as e:
+        stream = MjpegReader(e.urls["mjpeg"])  # a viewer: frames are produced
+        try:
+            stream.next()
+            done = threading.Event()
+            e.core.handle(v.encode(v.AbsolutePosition(800, 0, 0x18, 0x17)),
+                          lambda reply: done.set() if reply[1] >> 4 == 5 else None)
+            assert done.wait(10.0), "no completion"
+            with urllib.request.urlopen(f"http://127.0.0.1:{e.ports['http']}/snapshot.jpg", timeout=2.0) as r:
+                jpeg = np.frombuffer(r.read(), np.uint8)  # the first frame produced after the request
+            assert read_pose_stamp(cv2.imdecode(jpeg, cv2.IMREAD_COLOR)) == (800, 0)
+            # the first frame, about 1.2 s x 5 on the way, the arrival (and a little slack for timing)
+            assert 3 <= len(calls) <= 1 + 7 + 1 + 2, len(calls)
+        finally:
+            stream.close()

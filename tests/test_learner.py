@@ -57,3 +57,43 @@ def test_weights_without_a_schedule_fall_back_to_trains_default_by_version():
     policy = Policy()
     assert policy.load(wire.Weights.from_state_dict(QNetwork().state_dict(), version=3000, run="file"))
     assert epsilon_for(ActorConfig(rig="arm"), policy) == pytest.approx(linear_epsilon(3000 + d.learning_starts, d))
+
+
+def test_learner_checkpoints_by_time_in_the_background_and_prints_its_progress(tmp_path, capsys):
+    """--checkpoint-every-s writes checkpoints while it learns (on the writer thread), --progress-every
+    prints one line with the figures an operator needs; a restarted learner resumes from the newest."""
+    from facefind_common import checkpoint as ckpt
+
+    dqn = DQNConfig(learning_starts=40, torch_threads=1)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    cfg = LearnerConfig(rig="arm", run_dir=tmp_path / "run", dqn=dqn, max_updates=32, checkpoint_every_s=1e-3,
+                        progress_every=1e-3)
+    with bus.open_session("router", listen=[endpoint]) as session:
+        learner = Learner(cfg, session)
+        try:
+            for seed in range(4):
+                learner.ingest(segment(20, seed))  # 80 transitions: 40 past the warm-up earn 40 updates
+            learner.run()
+        finally:
+            learner.close()
+        assert learner.dqn.updates == 32  # 8 updates a round
+        assert learner.writer.written >= 1  # by time, in the background, before the final save
+        assert ckpt.read(ckpt.checkpoint_path(tmp_path / "run" / "checkpoint"))[1]["counters"]["updates"] == 32
+        line = [x for x in capsys.readouterr().out.splitlines() if x.startswith("learner: updates")][-1]
+        for key in ("updates/s", "replay", "ratio", "loss", "mean_q", "epsilon", "weights"):
+            assert f" {key} " in line, line
+        again = Learner(LearnerConfig(rig="arm", run_dir=tmp_path / "run", dqn=dqn), session)
+        try:
+            assert again.dqn.updates == 32 and again.counters["incarnation"] == 1
+        finally:
+            again.close()
+
+
+def test_learner_checkpoint_flags():
+    from services.learner.learner import parse_args
+
+    cfg = parse_args(["--checkpoint-every", "2000", "--checkpoint-every-s", "30", "--progress-every", "10"])
+    assert (cfg.checkpoint_every, cfg.checkpoint_every_s, cfg.progress_every) == (2000, 30.0, 10.0)
+    assert parse_args([]).checkpoint_every_s == 60.0
+    with pytest.raises(SystemExit):
+        parse_args(["--checkpoint-every-s", "0"])

@@ -251,6 +251,67 @@ def test_rotation_by_duration(tmp_path):
     assert sum(counts) == written and all(c > 0 for c in counts)
 
 
+def test_numbering_goes_on_and_never_overwrites(tmp_path):
+    """A writer restarted on a prefix continues after the highest number there; the old (cut) file stays."""
+    cut = tmp_path / "rec-0003.mcap"
+    cut.write_bytes(_cut_file(tmp_path))
+    before = cut.read_bytes()
+    (tmp_path / "rec-0001.mcap").write_bytes(before)
+    (tmp_path / "other-0009.mcap").write_bytes(before)  # another prefix: not ours
+    with McapLogWriter(tmp_path / "rec", SCHEMAS) as w:
+        assert w.next_index == 4
+        assert w.write("k", wire("stats", 1))
+    assert [p.name for p in w.paths] == ["rec-0004.mcap"]
+    assert cut.read_bytes() == before and mcaplog.summarize(w.paths[0])["finished"]
+    s = mcaplog.summarize(cut)
+    assert not s["finished"] and s["messages"] > 0  # the cut file is still readable
+    assert [i for i, _ in mcaplog.sequence_files(tmp_path / "rec")] == [1, 3, 4]
+
+
+def _cut_file(tmp_path: Path) -> bytes:
+    """The bytes of a file whose writer was killed: a finished file without its last third."""
+    w, _ = write_sample(tmp_path / "src", n=60, chunk_size=2_000)
+    data = w.paths[0].read_bytes()
+    return data[: len(data) * 2 // 3]
+
+
+def test_retention_deletes_the_oldest_finished_files_never_the_open_one(tmp_path):
+    rng = np.random.default_rng(4)
+    old = tmp_path / "ret-0000.mcap"  # a previous incarnation's file under the same prefix: counted, oldest
+    old.write_bytes(_cut_file(tmp_path))
+    cfg = McapLogConfig(chunk_size=20_000, rotate_bytes=100_000, rotate_s=None, max_total_bytes=300_000)
+    sizes = []
+    with McapLogWriter(tmp_path / "ret", SCHEMAS, cfg) as w:
+        for i in range(120):  # ~1.2 MB of incompressible payload: a dozen files of 100 KB
+            assert w.write("facefind/sim/transitions/a0", wire("transition", i, obs=rng.bytes(10_000)))
+            wait_until(lambda n=i + 1: w.stats()["written"] == n, what="message written")
+            on_disk = [p for _, p in mcaplog.sequence_files(tmp_path / "ret")]
+            sizes.append(sum(p.stat().st_size for p in on_disk))
+            assert w.paths[-1] in on_disk  # the open file is never deleted
+    stats = w.stats()
+    deleted = [p for p, _ in w.deleted]
+    assert deleted[0] == old and stats["deleted_files"] == len(deleted) >= 8
+    assert stats["deleted_bytes"] == sum(n for _, n in w.deleted)
+    remaining = [p for _, p in mcaplog.sequence_files(tmp_path / "ret")]
+    assert remaining == [p for p in w.paths if p not in deleted] and remaining[-1] == w.paths[-1]
+    assert deleted == sorted(deleted)  # oldest first
+    assert all(mcaplog.summarize(p)["finished"] for p in remaining)
+    # Checked at each rotation: the total exceeds the budget by at most the file being written.
+    assert max(sizes) <= 300_000 + 100_000 + 2 * 20_000
+    assert (tmp_path / "src-0000.mcap").is_file()  # another prefix in the folder is not this writer's to delete
+
+
+def test_retention_keeps_the_open_file_even_past_the_budget(tmp_path):
+    cfg = McapLogConfig(rotate_bytes=None, rotate_s=None, max_total_bytes=1, retention_check_s=0.0,
+                        flush_interval_s=0.01)
+    with McapLogWriter(tmp_path / "one", SCHEMAS, cfg) as w:
+        for i in range(20):
+            assert w.write("k", wire("stats", i, pad=b"x" * 1000))
+        wait_until(lambda: w.stats()["flushed"] == 20, what="flushed")  # the flush ran retention: one file
+        assert w.paths[0].exists() and w.stats()["deleted_files"] == 0
+    assert mcaplog.summarize(w.paths[0])["counts"]["k"] == 20
+
+
 # ------------------------------------------------------------------------------------------------- drops
 
 
@@ -307,11 +368,30 @@ def test_foxglove_image_validates_and_decodes(shape):
     assert msg["timestamp"] == {"sec": 12, "nsec": 345_678_901} and msg["format"] == "png"
     decoded = cv2.imdecode(np.frombuffer(base64.b64decode(msg["data"]), np.uint8), cv2.IMREAD_UNCHANGED)
     assert np.array_equal(decoded if frame.ndim == 2 else decoded[..., ::-1], frame)  # PNG is lossless, RGB kept
-    assert json.loads(mcaplog.foxglove_compressed_image(frame, 0, "c", "jpeg"))["format"] == "jpeg"
+    jpeg = json.loads(mcaplog.foxglove_compressed_image(frame, 0, "c", "jpeg"))
+    jsonschema.validate(jpeg, mcaplog.FOXGLOVE_COMPRESSED_IMAGE_SCHEMA)
+    assert jpeg["format"] == "jpeg"
+    data = base64.b64decode(jpeg["data"])
+    assert data[:2] == b"\xff\xd8"  # a JPEG stream (SOI marker): what Foxglove's image panel decodes
+    decoded = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    assert decoded.shape == frame.shape
     with pytest.raises(ValueError):
         mcaplog.foxglove_compressed_image(frame.astype(np.float32), 0, "camera")
     with pytest.raises(jsonschema.ValidationError):
         jsonschema.validate({**msg, "format": "bmp"}, mcaplog.FOXGLOVE_COMPRESSED_IMAGE_SCHEMA)
+
+
+def test_jpeg_mirror_of_a_smooth_frame_is_close_and_smaller_than_png():
+    """Camera-like content (smooth, not noise): JPEG q90 is near-lossless to the eye and smaller."""
+    y, x = np.mgrid[0:84, 0:84]
+    frame = (128 + 60 * np.sin(x / 9.0) * np.cos(y / 13.0)).astype(np.uint8)
+    sizes = {}
+    for fmt in ("png", "jpeg"):
+        msg = json.loads(mcaplog.foxglove_compressed_image(frame, 5, "state", fmt))
+        sizes[fmt] = len(msg["data"])
+        decoded = cv2.imdecode(np.frombuffer(base64.b64decode(msg["data"]), np.uint8), cv2.IMREAD_UNCHANGED)
+        assert np.abs(decoded.astype(int) - frame).mean() < (0.01 if fmt == "png" else 2.0)
+    assert sizes["jpeg"] < sizes["png"]
 
 
 def test_stats_json_for_plot_panel():

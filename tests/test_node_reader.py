@@ -55,6 +55,12 @@ def recorded(tmp_path) -> Path:
                 )
                 assert w.write_stats("facefind/sim/stats/learner/json", {"loss": 1.0 / (i + 1)})
         assert w.write("facefind/sim/junk", b"\xc1 not msgpack")
+        header = {"version": 3, "run": "r", "arch": "a", "dtype": "float32", "epsilon": None, "ts": 1,
+                  "sha256": "0" * 64, "tensor_bytes": 0, "payload_bytes": 0, "tensors_recorded": False}
+        assert w.write_json("facefind/sim/weights/header", json.dumps(header).encode(),
+                            mcaplog.WEIGHTS_HEADER_SCHEMA_NAME)  # the recorder's slimmed weights
+        assert w.write_image("facefind/sim/transitions/a0/image", rng.integers(0, 255, (84, 84), np.uint8),
+                             ts_ns=1, frame_id="a0", fmt="jpeg")  # the recorder's mirrors
         assert w.write_event("facefind/sim/liveliness", {"kind": "put", "key": "facefind/sim/actor/a0"})
     [path] = w.paths
     return path
@@ -67,6 +73,8 @@ def test_node_indexed_reader_matches_python(recorded):
     assert theirs["counts"] == ours["counts"]
     assert theirs["schemas"]["facefind/sim/camera/a0/foxglove"] == mcaplog.FOXGLOVE_COMPRESSED_IMAGE
     assert theirs["schemas"]["facefind/sim/transitions/a0"] == "transition"
+    assert theirs["schemas"]["facefind/sim/weights/header"] == mcaplog.WEIGHTS_HEADER_SCHEMA_NAME
+    assert theirs["schemas"]["facefind/sim/transitions/a0/image"] == mcaplog.FOXGLOVE_COMPRESSED_IMAGE
     assert node_counts(recorded, stream=True) == theirs | {"reader": "stream"}
 
 

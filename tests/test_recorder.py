@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import base64
 import contextlib
+import hashlib
 import io
 import json
 import os
@@ -15,6 +16,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 from collections import defaultdict
 from collections.abc import Callable, Iterator
@@ -188,15 +190,99 @@ def test_every_published_message_is_recorded_byte_for_byte(router, tmp_path):
         msg = json.loads(m.data)
         jsonschema.validate(msg, schemas[image_key])
         assert schemas[image_key]["title"] == "foxglove.CompressedImage"
+    assert all(json.loads(m.data)["format"] == "jpeg" for m in images)
     decoded = [cv2.imdecode(np.frombuffer(base64.b64decode(json.loads(m.data)["data"]), np.uint8),
                             cv2.IMREAD_UNCHANGED) for m in images[:len(first.frames)]]
-    assert all(np.array_equal(d, f) for d, f in zip(decoded, first.frames, strict=True))
+    # JPEG is lossy: the mirror shows the frame (the msgpack channel keeps it exactly). Uniform noise frames
+    # are JPEG's worst case; camera frames come out far closer (test_mcaplog).
+    assert all(d.shape == f.shape and np.abs(d.astype(int) - f).mean() < 20
+               for d, f in zip(decoded, first.frames, strict=True))
     plots = [json.loads(m.data) for m in messages if m.topic == "facefind/arm/stats/pub-0/plot"]
     assert len(plots) == 6
     for p in plots:
         jsonschema.validate(p, schemas["facefind/arm/stats/pub-0/plot"])
         assert "note" not in p and p["ok"] == 1
     assert plots[0]["loss"] is None  # NaN -> null
+
+
+def weights_message(version: int, run: str = "run-1") -> wire.Weights:
+    from safetensors.numpy import save
+
+    tensors = {"fc.weight": np.full((16, 8), version, np.float32), "fc.bias": np.arange(16, dtype=np.float32)}
+    return wire.Weights(version=version, run=run, arch="test-arch", dtype="float32", tensors=save(tensors),
+                        epsilon=0.5)
+
+
+def test_weights_slimmer_keeps_every_header_and_tensors_once_per_interval(tmp_path):
+    from services.recorder.recorder import WeightsSlimmer
+
+    key = bus.weights_key("ptz")
+    base = 1_700_000_000_000_000_000
+    sent = [(v, weights_message(v).encode(), base + v * 10 * 10**9) for v in range(14)]  # one every 10 s
+    with mcaplog.McapLogWriter(tmp_path / "w", wire.SCHEMAS) as writer:
+        slim = WeightsSlimmer(writer, every_s=60, capacity=32)  # a burst: the test offers faster than it hashes
+        for _, payload, recv in sent:
+            slim.offer(key, payload, recv)
+        slim.offer(key, b"\xc1 not weights", base + 141 * 10**9)  # not decodable: kept as received
+        slim.close()
+    messages = list(mcaplog.iter_messages(writer.paths[0]))
+    full = [m for m in messages if m.topic == key]
+    headers = [json.loads(m.data) for m in messages if m.topic == key + "/header"]
+    assert [wire.decode(m.data).version for m in full[:-1]] == [0, 6, 12]  # at 0 s, 60 s, 120 s
+    assert full[-1].data == b"\xc1 not weights" and slim.invalid == 1
+    assert [m.data for m in full[:-1]] == [sent[v][1] for v in (0, 6, 12)]  # byte for byte
+    assert [h["version"] for h in headers] == list(range(14))
+    assert [h["tensors_recorded"] for h in headers] == [v in (0, 6, 12) for v in range(14)]
+    schema = next(m for m in messages if m.topic == key + "/header").schema_name
+    assert schema == mcaplog.WEIGHTS_HEADER_SCHEMA_NAME
+    for h, (_, payload, _) in zip(headers, sent, strict=True):
+        msg = wire.decode(payload)
+        assert h["sha256"] == hashlib.sha256(msg.tensors).hexdigest()
+        assert (h["run"], h["arch"], h["dtype"], h["epsilon"], h["ts"]) == ("run-1", "test-arch", "float32", 0.5,
+                                                                              msg.ts)
+        assert h["payload_bytes"] == len(payload) and h["tensor_bytes"] == len(msg.tensors)
+        jsonschema.validate(h, mcaplog.WEIGHTS_HEADER_SCHEMA)
+    assert (slim.full, slim.headers, slim.dropped) == (3, 14, 0)
+
+    with mcaplog.McapLogWriter(tmp_path / "all", wire.SCHEMAS) as writer:  # --weights-every all
+        slim = WeightsSlimmer(writer, every_s=None)
+        for _, payload, recv in sent[:4]:
+            slim.offer(key, payload, recv)
+        slim.close()
+    assert sum(m.topic == key for m in mcaplog.iter_messages(writer.paths[0])) == 4
+
+
+def test_weights_slimmer_drops_and_counts_when_its_queue_is_full():
+    from services.recorder.recorder import WeightsSlimmer
+
+    class StuckWriter:  # the writer thread's stand-in: the first full write blocks until released
+        def __init__(self):
+            self.release, self.entered = threading.Event(), threading.Event()
+            self.drops: list[str] = []
+
+        def write(self, key, payload, recv_ns):
+            self.entered.set()
+            assert self.release.wait(20)
+            return True
+
+        def write_json(self, *args, **kwargs):
+            return True
+
+        def note_drop(self, topic):
+            self.drops.append(topic)
+
+    writer = StuckWriter()
+    slim = WeightsSlimmer(writer, every_s=None, capacity=1)
+    key = bus.weights_key("arm")
+    payload = weights_message(1).encode()
+    slim.offer(key, payload, 1)
+    assert writer.entered.wait(20)  # the thread holds message 1
+    slim.offer(key, payload, 2)  # waits in the queue
+    slim.offer(key, payload, 3)  # no room: dropped, counted, never blocking the caller
+    assert (slim.offered, slim.dropped, writer.drops) == (3, 1, [key])
+    writer.release.set()
+    slim.close()
+    assert (slim.full, slim.headers) == (2, 2)
 
 
 def _inspect(*argv: str) -> tuple[int, str]:
@@ -255,9 +341,79 @@ def test_sigkill_keeps_everything_before_the_last_flush(router, tmp_path):
 def test_recorder_cli_refuses_bad_arguments():
     from services.recorder.recorder import parse_args
 
-    for bad in (["--flush-s", "0"], ["--id", "a/b"], ["--rotate-mb", "-1"], ["--listen", "tcp/127.0.0.1:1"]):
+    for bad in (["--flush-s", "0"], ["--id", "a/b"], ["--rotate-mb", "-1"], ["--listen", "tcp/127.0.0.1:1"],
+                ["--weights-every", "often"], ["--weights-every", "-5"], ["--max-total-mb", "100", "--rotate-mb", "80"],
+                ["--max-total-mb", "100", "--rotate-mb", "0"], ["--progress-every", "-1"]):
         with pytest.raises(SystemExit), contextlib.redirect_stderr(io.StringIO()):
             parse_args(bad)
     cfg = parse_args(["--rig", "ptz", "--rotate-mb", "0", "--no-mirrors"])
     assert cfg.key == "facefind/ptz/**" and cfg.rotate_mb is None and not cfg.mirrors
     assert cfg.presence_rigs == ("ptz",) and parse_args([]).presence_rigs == wire.RIGS
+    d = parse_args([])
+    assert (d.weights_every_s, d.max_total_mb, d.rotate_mb, d.progress_every_s) == (120.0, None, 1024.0, 30.0)
+    assert parse_args(["--weights-every", "all"]).weights_every_s is None
+    assert parse_args(["--weights-every", "0"]).weights_every_s is None
+    assert parse_args(["--weights-every", "30"]).weights_every_s == 30.0
+    assert parse_args(["--max-total-mb", "2000"]).rotate_mb == 500  # files small enough for retention to work
+    assert parse_args(["--max-total-mb", "2000", "--rotate-mb", "100"]).rotate_mb == 100
+
+
+def test_restarted_recorder_goes_on_numbering_and_slims_weights(router, tmp_path):
+    """SIGKILL, then a restart on the same --out: a new file with the next number (the cut one stays readable);
+    weights: a header for every version, tensors for the first of each incarnation (default --weights-every)."""
+    out = tmp_path / "rec"
+    key = bus.weights_key("arm")
+    sent: list[bytes] = []
+
+    def publish_weights(session, stats: RecorderStats, versions: range) -> dict:
+        pub = bus.declare_publisher(session, key)
+        try:
+            assert bus.wait_for_subscribers(pub, 20)
+            for v in versions:
+                sent.append(weights_message(v).encode())
+                pub.put(sent[-1])
+            return stats.wait_for(lambda s: s["weights/headers"] == len(versions) and s["backlog"] == 0
+                                  and s["flushed"] >= s["written"], 20, f"{len(versions)} weights headers flushed")
+        finally:
+            pub.undeclare()
+
+    recorder = start_recorder(router, out, "--rig", "arm", "--progress-every", "0.2")
+    try:
+        with bus.open_session("client", connect=[router]) as session:
+            stats = RecorderStats(session, "arm")
+            stats.wait_for(lambda v: True, 30, "anything (recorder up)")
+            first = publish_weights(session, stats, range(5))
+            assert first["weights/full"] == 1 and first["mb_written"] > 0
+            recorder.send_signal(signal.SIGKILL)
+            recorder.wait(10)
+            (cut,) = sorted(out.glob("*.mcap"))
+            cut_bytes = cut.read_bytes()
+            recorder = start_recorder(router, out, "--rig", "arm", "--progress-every", "0.2")
+            stats.wait_for(lambda v: v["weights/headers"] == 0, 30, "the new recorder up")
+            publish_weights(session, stats, range(5, 8))
+        recorder.send_signal(signal.SIGTERM)
+        assert recorder.wait(30) == 0
+    finally:
+        recorder.kill()
+        recorder.wait(10)
+
+    files = sorted(out.glob("*.mcap"))
+    assert [f.name for f in files] == [cut.name, cut.name.replace("-0000.mcap", "-0001.mcap")]
+    assert files[0].read_bytes() == cut_bytes  # the cut file was not touched
+    assert not mcaplog.summarize(files[0])["finished"] and mcaplog.summarize(files[1])["finished"]
+    log = (tmp_path / "rec.log").read_text()
+    assert "resumed: numbering goes on at 0001" in log
+    progress = [line for line in log.splitlines() if line.startswith("recorder: messages ")]
+    assert progress and all(k in progress[-1] for k in ("MB ", "MB/h ", "drops 0", "files 1", "weights "))
+
+    messages = recorded(out)
+    full = [wire.decode(m.data) for m in messages if m.topic == key]
+    headers = [json.loads(m.data) for m in messages if m.topic == key + "/header"]
+    assert [w.version for w in full] == [0, 5]  # the first of each incarnation: nothing since the last 60 s
+    assert [h["version"] for h in headers] == list(range(8))  # every version that went out
+    assert [h["sha256"] for h in headers] == [hashlib.sha256(wire.decode(p).tensors).hexdigest() for p in sent]
+
+    rc, text = _inspect(str(out))
+    assert rc == 0 and "TRUNCATED" in text and f"{files[1]}: finished" in text
+    assert f"weights {key}: 8 versions recorded; 2 in full (0, 5); 6 header-only, not re-publishable " \
+           "(1, 2, 3, 4, 6, 7)" in text

@@ -14,6 +14,7 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+import msgpack
 import numpy as np
 import pytest
 import zenoh
@@ -151,6 +152,65 @@ def test_replay_cli_filters_by_topic_and_time_and_skips_recorder_json(router, re
 
     rc, text = run_cli("replay", str(path), "--connect", router, "--topic", "facefind/nothing/**", "--fast")
     assert rc == 0 and "replay: 0 messages" in text  # nothing matches: nothing sent
+
+
+def weights_recording(path: Path) -> list[bytes]:
+    """Weights as the recorder leaves them with --weights-every: versions 0..5 sent, tensors of 0 and 5 kept,
+    a header for each; and a message on the weights key that does not decode (NaN tensors). Returns the
+    full payloads that are fit to re-publish."""
+    from safetensors.numpy import save
+
+    from services.recorder.recorder import weights_header
+
+    key = bus.weights_key("arm")
+    full = []
+    with McapLogWriter(path, wire.SCHEMAS) as w:
+        for v in range(6):
+            t = BASE_NS + v * 1_000_000
+            msg = wire.Weights(version=v, run="r1", arch="a", dtype="float32",
+                               tensors=save({"w": np.full(4, v, np.float32)}), ts=t)
+            payload = msg.encode()
+            kept = v in (0, 5)
+            if kept:
+                assert w.write(key, payload, recv_ns=t)
+                full.append(payload)
+            assert w.write_json(key + "/header", weights_header(msg, len(payload), kept),
+                                mcaplog.WEIGHTS_HEADER_SCHEMA_NAME, publish_ns=t, recv_ns=t)
+        nan = msgpack.packb({"t": "weights", "v": 1, "ts": BASE_NS + 9_000_000, "version": 9, "run": "r1",
+                             "arch": "a", "dtype": "float32", "tensors": save({"w": np.full(4, np.nan, np.float32)})})
+        assert w.write(key, nan, recv_ns=BASE_NS + 9_000_000)
+    with McapLogWriter(path, wire.SCHEMAS) as w:  # the next file (-0001): header-only versions, no tensors
+        for v in (6, 7):
+            t = BASE_NS + 10_000_000 + v * 1_000_000
+            msg = wire.Weights(version=v, run="r1", arch="a", dtype="float32",
+                               tensors=save({"w": np.full(4, v, np.float32)}), ts=t)
+            assert w.write_json(key + "/header", weights_header(msg, len(msg.encode()), False),
+                                mcaplog.WEIGHTS_HEADER_SCHEMA_NAME, publish_ns=t, recv_ns=t)
+    return full
+
+
+def test_replay_republishes_full_weights_only_and_says_which(router, tmp_path):
+    full = weights_recording(tmp_path / "w")
+    key = bus.weights_key("arm")
+    with bus.open_session("client", connect=[router]) as sub_session:
+        collector = Collector(sub_session)
+        rc, text = run_cli("replay", str(tmp_path), "--connect", router, "--fast", "--keep-order", "--wait", "20")
+        assert rc == 0, text
+        got = collector.wait_for(len(full))
+    assert got[:2] == [(key, p) for p in full]  # versions 0 and 5, byte for byte
+    # ... and nothing else was put (no header record, no broken Weights): the replay's own count
+    assert f"replay: 2 messages ({sum(map(len, full)) / 1e6:.1f} MB)" in text
+    assert (f"replay: weights {key}: 8 versions recorded; 2 re-published in full (0, 5); 6 header-only, "
+            "not re-publishable (1, 2, 3, 4, 6, 7); 1 undecodable, skipped") in text
+
+    rc, text = run_cli("inspect", str(tmp_path))
+    assert rc == 0
+    assert (f"weights {key}: 8 versions recorded; 2 in full (0, 5); 6 header-only, not re-publishable "
+            "(1, 2, 3, 4, 6, 7)") in text
+    rc, out = run_cli("inspect", str(tmp_path), "--json")
+    info = json.loads(out)["weights"][key]
+    assert (info["versions"], info["full"], info["header_only"], info["undecodable"]) == \
+        (8, [0, 5], [1, 2, 3, 4, 6, 7], 1)
 
 
 def _messages(log_s: list[float]) -> list[LoggedMessage]:

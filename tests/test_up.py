@@ -1,9 +1,12 @@
-"""`facefind up` as a user runs it: every service comes up, the status table shows them, a time budget
-stops the run by itself, and no process is left behind."""
+"""`facefind up` as a user runs it: every service comes up, the status table shows them (and `facefind
+status` from outside), a time budget stops the run by itself with exit status 0, and no process is left
+behind. Supervision (restarts, crash loops): tests/test_supervision.py."""
 
 import json
+import os
 import subprocess
 import sys
+import time
 
 import pytest
 from netutil import free_port
@@ -12,24 +15,52 @@ from netutil import free_port
 @pytest.mark.timeout(200)
 def test_up_runs_every_service_and_stops_by_itself(tmp_path, small_ptz_capture):
     run_dir = tmp_path / "run"
+    port = free_port()
     cmd = [sys.executable, "-m", "facefind_common.cli", "up", "--rig", "ptz", "--env", "replay",
-           "--dataset", str(small_ptz_capture), "--port", str(free_port()), "--run-dir", str(run_dir),
+           "--dataset", str(small_ptz_capture), "--port", str(port), "--run-dir", str(run_dir),
            "--time-budget", "45", "--no-bridge", "--set", "learning_starts=200", "--set", "torch_threads=1",
            "--eval-every", "100"]
-    out = subprocess.run(cmd, capture_output=True, text=True, timeout=180)
+    up = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        # `facefind status` shows the same table from outside, here as JSON, once the learner published stats
+        status, deadline = None, time.monotonic() + 120
+        while time.monotonic() < deadline and up.poll() is None:
+            if (run_dir / "secrets" / "router.json5").exists() and (run_dir / "children.json").exists():
+                status = subprocess.run([sys.executable, "-m", "facefind_common.cli", "status", "--connect",
+                                         f"tcp/127.0.0.1:{port}", "--once", "--json", "--wait", "30"],
+                                        capture_output=True, text=True, timeout=60,
+                                        env={**os.environ, "FACEFIND_SECRETS": str(run_dir / "secrets")})
+                if status.returncode == 0 and "learner" in json.loads(status.stdout)["components"]:
+                    break
+            time.sleep(0.5)
+        stdout, stderr = up.communicate(timeout=180)
+    finally:
+        if up.poll() is None:
+            up.kill()
+    out = subprocess.CompletedProcess(cmd, up.returncode, stdout, stderr)
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    assert status is not None and status.returncode == 0, status and status.stderr
+    seen = json.loads(status.stdout)
+    assert {"learner", "actor-0", "actor-1"} <= set(seen["live"]) and seen["components"]["learner"]["updates"] >= 0
     assert "time budget 45 s reached" in out.stdout
     # the non-interactive status table names every component
     for name in ("learner", "actor-0", "actor-1"):
         assert name in out.stdout, out.stdout[-2000:]
     summary = json.loads((run_dir / "summary.json").read_text())
-    assert summary["reason"].startswith("time budget")
+    assert summary["reason"].startswith("time budget") and summary["exit_status"] == 0
+    assert all(c["restarts"] == 0 for c in summary["children"].values()), summary["children"]
     assert (run_dir / "checkpoint" / "checkpoint.safetensors").exists()  # the learner checkpointed on SIGTERM
     if summary["evals"]:  # the evaluator kept the best-evaluated weights where facefind train keeps its own
         assert (run_dir / "checkpoint" / "best" / "checkpoint.safetensors").exists()
     assert list((run_dir / "recording").glob("*.mcap"))
     left = subprocess.run(["pgrep", "-af", str(run_dir)], capture_output=True, text=True).stdout.strip()
     assert not left, left
+
+
+def test_status_says_when_there_is_no_system_to_show():
+    out = subprocess.run([sys.executable, "-m", "facefind_common.cli", "status", "--once", "--connect",
+                          f"tcp/127.0.0.1:{free_port()}"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 1 and "cannot reach the router at tcp/127.0.0.1:" in out.stderr, out.stderr
 
 
 def test_up_passes_the_exploration_choice_to_actors_only(tmp_path):

@@ -10,7 +10,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-N_PERSONS = 24
+N_BASE_PERSONS = 24  # persons 0..23: the original set (their specs and frames never change)
 PARTS: tuple[str, ...] = ("face", "head", "torso", "arms", "legs", "feet")
 
 HEIGHT_RANGE = (1.55, 1.90)  # metres, floor to top of head
@@ -21,6 +21,19 @@ HEIGHT_RANGE = (1.55, 1.90)  # metres, floor to top of head
 LFW_FACES: tuple[int, ...] = (
     0, 1, 2, 3, 5, 6, 7, 8, 9, 10, 11, 12, 14, 15, 16, 17, 18, 19, 20, 21, 23, 24, 25,
 )
+# More faces: the LFW faces from 26 on that pass the same test (re-measured on a 160x120 grey canvas: 89 of the
+# 100 pass there; the original 23 above stay as they are). Persons 24.. wear them, one each: no two persons
+# share a face.
+EXTRA_LFW_FACES: tuple[int, ...] = (
+    26, 27, 28, 29, 31, 32, 33, 34, 35, 36, 37, 38, 39, 40, 41, 42, 43, 44, 45, 46, 48, 49, 50, 51, 53, 54, 55,
+    56, 57, 58, 60, 61, 62, 63, 64, 65, 66, 67, 68, 69, 70, 71, 72, 73, 74, 75, 76, 77, 78, 79, 80, 81, 84, 85,
+    86, 87, 88, 89, 90, 91, 92, 93, 94, 95, 97, 98, 99,
+)
+N_PERSONS = N_BASE_PERSONS + len(EXTRA_LFW_FACES)  # 91
+# Faces kept for testing: no training run may use these persons (train refuses them), so an evaluation on
+# them is on faces the policy has never seen, whatever else it was trained on.
+TEST_ONLY_PERSONS: tuple[int, ...] = tuple(range(N_PERSONS - 16, N_PERSONS))
+
 # The Haar cascade's box on skimage.data.astronaut() (x, y, w, h): cropping it gives a face framed like an
 # LFW crop (the cascade's box is ~0.95 of an upscaled LFW crop).
 ASTRONAUT_FACE_BOX = (177, 66, 95, 95)
@@ -42,15 +55,26 @@ SHOE_COLOURS = ((0.05, 0.05, 0.05), (0.40, 0.25, 0.15), (0.85, 0.85, 0.85), (0.6
 
 def face_source(i: int) -> str:
     _check(i)
-    return "astronaut" if i == 0 else f"lfw:{LFW_FACES[i - 1]}"
+    if i == 0:
+        return "astronaut"
+    return f"lfw:{LFW_FACES[i - 1]}" if i < N_BASE_PERSONS else f"lfw:{EXTRA_LFW_FACES[i - N_BASE_PERSONS]}"
+
+
+def check_training_persons(persons) -> None:
+    """ValueError if a training set includes a face reserved for testing (TEST_ONLY_PERSONS)."""
+    reserved = sorted(set(int(p) for p in persons) & set(TEST_ONLY_PERSONS))
+    if reserved:
+        raise ValueError(f"persons {reserved} wear faces reserved for testing ({TEST_ONLY_PERSONS[0]}-"
+                         f"{TEST_ONLY_PERSONS[-1]}); train on others and evaluate on these")
 
 
 def person_spec(i: int) -> dict:
     """Everything that makes person i themselves, JSON-able. Positions are per rig (see rigs.py)."""
     _check(i)
     rng = np.random.default_rng(7919 + 104729 * i)
-    # Heights spread evenly over the range (shuffled by person), so every capture set spans it.
-    height = HEIGHT_RANGE[0] + (HEIGHT_RANGE[1] - HEIGHT_RANGE[0]) * ((i * 7) % N_PERSONS) / (N_PERSONS - 1)
+    # Heights spread evenly over the range (shuffled by person), so every capture set spans it. The base
+    # count, not N_PERSONS: adding persons must not move the original 24.
+    height = HEIGHT_RANGE[0] + (HEIGHT_RANGE[1] - HEIGHT_RANGE[0]) * ((i * 7) % N_BASE_PERSONS) / (N_BASE_PERSONS - 1)
 
     def pick(palette):
         return [round(float(c), 3) for c in palette[int(rng.integers(len(palette)))]]

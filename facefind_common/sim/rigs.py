@@ -15,13 +15,14 @@ ptz: pose {"pan", "tilt"}. The camera's optical centre is fixed on a tripod at (
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
 from ..grid import PoseGrid, arm_grid, ptz_grid
 from .kinematics import URDF, IKConfig, XArm6
 from .persons import FACE_SIZE, head_size, person_spec
+from .randomise import SceneDraw
 from .room import RoomConfig
 from .scene import Camera, Light, Placement, RenderedFrame, Scene
 
@@ -36,6 +37,19 @@ VARIANT_STEP = ((0.0, 0.0, 0.0), (0.10, 0.08, 0.12))  # dx (m), dy (m), yaw (rad
 # IK solutions by (arm geometry, pose), shared by every arm rig in the process: the solver starts from fixed
 # seeds, so the answer depends on nothing else, and a capture over 24 persons solves each pose once.
 _IK_CACHE: dict[tuple, tuple[np.ndarray, float, float]] = {}
+
+
+def _lit(variant: int, draw: SceneDraw | None) -> tuple[Light, RoomConfig]:
+    """The variant's light and room, randomised by a draw."""
+    if draw is None:
+        return LIGHTS[variant], RoomConfig()
+    return draw.light(LIGHTS[variant]), draw.room(RoomConfig())
+
+
+def _jittered(where: Placement, draw: SceneDraw | None) -> Placement:
+    if draw is None:
+        return where
+    return replace(where, x=where.x + draw.person_dx, y=where.y + draw.person_dy, yaw=where.yaw + draw.person_dyaw)
 
 
 def face_height(spec: dict, face_size: float) -> float:
@@ -134,13 +148,15 @@ class _Rig:
 class ArmRig(_Rig):
     name = "arm"
 
-    def __init__(self, person: int, variant: int = 0, config: ArmRigConfig = ArmRigConfig()):
+    def __init__(self, person: int, variant: int = 0, config: ArmRigConfig = ArmRigConfig(),
+                 draw: SceneDraw | None = None):
         _check_variant(variant)
         self.config = c = config
         self.grid = arm_grid()
         self.spec = person_spec(person)
         self.variant = variant
-        self.scene = Scene(Camera(c.width, c.height, c.fov_v_deg), LIGHTS[variant], RoomConfig(), variant)
+        self.draw = draw  # domain randomisation (randomise.py); None = the fixed scene
+        self.scene = Scene(Camera(c.width, c.height, c.fov_v_deg), *_lit(variant, draw), variant)
         try:
             self.placement = self._placement()
             self.scene.add_person(self.spec, self.placement, c.face_size, c.face_px)
@@ -159,8 +175,8 @@ class ArmRig(_Rig):
         mid_z = (self.grid.axes[1].start + self.grid.axes[1].stop) / 2
         # Looking down at the rig, half way: people facing a camera on the floor tilt their head down.
         pitch = 0.5 * math.atan2(face_height(s, c.face_size) - mid_z, distance)
-        return Placement(x=distance + dx, y=c.lateral * s["lateral_u"] + dy, yaw=yaw, head_pitch=pitch,
-                         arm_pose=self.variant)
+        return _jittered(Placement(x=distance + dx, y=c.lateral * s["lateral_u"] + dy, yaw=yaw, head_pitch=pitch,
+                                   arm_pose=self.variant), self.draw)
 
     @staticmethod
     def camera_rotation(theta: float) -> np.ndarray:
@@ -201,6 +217,8 @@ class ArmRig(_Rig):
         q, _, _ = self._solve(pose)
         self.arm.set_joints(q)
         eye, R = self.arm.tool_pose()
+        if self.draw is not None and self.draw.camera_dz:
+            eye = eye + np.array([0.0, 0.0, self.draw.camera_dz])
         return eye, R[:, 2], -R[:, 0]
 
     def render(self, pose: dict[str, float]) -> RenderedFrame:
@@ -219,13 +237,17 @@ class ArmRig(_Rig):
 class PtzRig(_Rig):
     name = "ptz"
 
-    def __init__(self, person: int, variant: int = 0, config: PtzRigConfig = PtzRigConfig()):
+    def __init__(self, person: int, variant: int = 0, config: PtzRigConfig = PtzRigConfig(),
+                 draw: SceneDraw | None = None):
         _check_variant(variant)
+        if draw is not None and draw.camera_dz:
+            config = replace(config, mount=(config.mount[0], config.mount[1], config.mount[2] + draw.camera_dz))
         self.config = c = config
         self.grid = ptz_grid()
         self.spec = person_spec(person)
         self.variant = variant
-        self.scene = Scene(Camera(c.width, c.height, c.fov_v_deg), LIGHTS[variant], RoomConfig(), variant)
+        self.draw = draw  # domain randomisation (randomise.py); None = the fixed scene
+        self.scene = Scene(Camera(c.width, c.height, c.fov_v_deg), *_lit(variant, draw), variant)
         try:
             self.placement = self._placement()
             self.scene.add_person(self.spec, self.placement, c.face_size, c.face_px)
@@ -239,8 +261,8 @@ class PtzRig(_Rig):
         dx, dy, yaw = VARIANT_STEP[self.variant]
         distance = lo + (hi - lo) * s["distance_u"]
         pitch = math.atan2(face_height(s, c.face_size) - c.mount[2], distance)  # < 0: the face looks up at the camera
-        return Placement(x=c.mount[0] + distance + dx, y=c.lateral * s["lateral_u"] + dy, yaw=yaw,
-                         head_pitch=0.5 * pitch, arm_pose=self.variant)
+        return _jittered(Placement(x=c.mount[0] + distance + dx, y=c.lateral * s["lateral_u"] + dy, yaw=yaw,
+                                   head_pitch=0.5 * pitch, arm_pose=self.variant), self.draw)
 
     def view(self, pose: dict[str, float]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         pan, tilt = _check_pose(self.grid, pose)
@@ -268,15 +290,16 @@ class PtzRig(_Rig):
 
 
 def make_rig(rig: str, person: int, variant: int = 0, width: int | None = None,
-             height: int | None = None) -> ArmRig | PtzRig:
+             height: int | None = None, draw: SceneDraw | None = None) -> ArmRig | PtzRig:
     """A rig showing person `person` (0..N_PERSONS-1) in capture `variant` (0 or 1); width/height override
-    the rig's frame size (the vertical field of view stays)."""
+    the rig's frame size (the vertical field of view stays); `draw` randomises light, room, camera height
+    and the person's step (randomise.py)."""
     size = {k: v for k, v in (("width", width), ("height", height)) if v is not None}
     for k, v in size.items():
         if not isinstance(v, int) or v < 16:
             raise ValueError(f"{k} must be an int >= 16, got {v!r}")
     if rig == "arm":
-        return ArmRig(person, variant, ArmRigConfig(**size))
+        return ArmRig(person, variant, ArmRigConfig(**size), draw)
     if rig == "ptz":
-        return PtzRig(person, variant, PtzRigConfig(**size))
+        return PtzRig(person, variant, PtzRigConfig(**size), draw)
     raise ValueError(f"unknown rig {rig!r} (expected 'arm' or 'ptz')")

@@ -32,6 +32,8 @@ from facefind_common import bus, wire
 from facefind_common.cli import epsilon_arg
 from facefind_common.dqn import DQNConfig, apex_epsilon, linear_epsilon
 from facefind_common.network import QNetwork
+from facefind_common.ops import cliargs
+from facefind_common.ops.progress import DEFAULT_EVERY_S, ProgressLine, add_progress_flag
 from facefind_common.replay import SegmentBuilder
 
 
@@ -56,9 +58,14 @@ class ActorConfig:
     max_episodes: int | None = None  # for tests and benchmarks
     torch_threads: int = 1
     weights: str | None = None  # a checkpoint to act with; weights on the bus are then ignored (deployment)
+    device: str = "cpu"  # torch device of the policy network (cpu, cuda, mps)
+    progress_every: float = DEFAULT_EVERY_S  # seconds between progress lines in the log (0: none)
 
 
-def build_env(rig: str, env: str, dataset: str | None, persons: str):
+def build_env(rig: str, env: str, dataset: str | None, persons: str, variants: str | None = None,
+              augment=None, randomise=None):
+    """augment (rl.augment.AugmentConfig): replay states perturbed per episode; randomise
+    (sim.randomise.Randomisation): live-sim domain randomisation (docs/generalisation.md)."""
     from facefind_common.capture import parse_persons
     from facefind_common.envs import make_replay_env, make_sim_env
     from facefind_common.train import default_capture
@@ -68,9 +75,11 @@ def build_env(rig: str, env: str, dataset: str | None, persons: str):
 
         return CorridorEnv()
     ids = parse_persons(persons)
+    vs = parse_persons(variants) if variants else None  # capture variants (ptz: the paper's two image sets)
     if env == "sim":
-        return make_sim_env(rig, ids)
-    return make_replay_env(dataset or default_capture(rig, ids), rig=rig, persons=list(ids))
+        return make_sim_env(rig, ids, (vs or (0,))[0], randomise=randomise)
+    return make_replay_env(dataset or default_capture(rig, ids, vs or (0,)), rig=rig, persons=list(ids),
+                           variants=list(vs) if vs else None, augment=augment)
 
 
 def _heads() -> dict[str, bool]:
@@ -84,8 +93,9 @@ class Policy:
 
     HEADS = _heads()
 
-    def __init__(self):
-        self.net = QNetwork().eval()
+    def __init__(self, device: str = "cpu"):
+        self.device = torch.device(device)
+        self.net = QNetwork().to(self.device).eval()
         self.arch = wire.arch_fingerprint(self.net.state_dict())  # what Weights.from_state_dict stamps
         self.version = wire.NO_WEIGHTS
         self.run: str | None = None
@@ -97,7 +107,7 @@ class Policy:
             if weights.arch not in self.HEADS:
                 self.refused += 1  # weights of another architecture: keep acting with what we have
                 return False
-            self.net = QNetwork(dueling=self.HEADS[weights.arch]).eval()
+            self.net = QNetwork(dueling=self.HEADS[weights.arch]).to(self.device).eval()
             self.arch = weights.arch
         self.net.load_state_dict(weights.state_dict())
         self.version, self.run, self.schedule_epsilon = weights.version, weights.run, weights.epsilon
@@ -106,15 +116,16 @@ class Policy:
     def load_file(self, path: str) -> None:
         """Pins the policy to a checkpoint's online network (deployment); CheckpointError says why not."""
         from facefind_common.checkpoint import CheckpointError, online_weights
+        from facefind_common.rl.pretrained import resolve_weights
 
-        tensors, updates = online_weights(path)
+        tensors, updates = online_weights(resolve_weights(path))  # a file, a run folder or pretrained:ptz
         weights = wire.Weights.from_state_dict(tensors, version=updates, run="file")
         if not self.load(weights):
             raise CheckpointError(f"{path}: not a facefind Q-network (architecture {weights.arch})")
 
     def q_values(self, obs: np.ndarray) -> np.ndarray:
         with torch.inference_mode():
-            return self.net(torch.from_numpy(np.ascontiguousarray(obs))).numpy()
+            return self.net(torch.from_numpy(np.ascontiguousarray(obs)).to(self.device)).cpu().numpy()
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         return self.q_values(obs).argmax(axis=1)
@@ -141,7 +152,7 @@ class Actor:
         torch.set_num_threads(cfg.torch_threads)  # several actors share the cores with the learner
         self.session = session
         self.env = env if env is not None else build_env(cfg.rig, cfg.env, cfg.dataset, cfg.persons)
-        self.policy = Policy()
+        self.policy = Policy(cfg.device)
         if cfg.weights:
             self.policy.load_file(cfg.weights)
         self.counter = wire.DecodeCounter()
@@ -170,6 +181,12 @@ class Actor:
         self.dropped_segments = 0
         self.published_segments = 0
         self.weight_swaps = 0
+        # The log's progress line: steps/s over the interval, success of the last 100 episodes, and staleness
+        # against the learner's update count when its Stats reach us (they carry `updates`).
+        self.progress = ProgressLine(cfg.actor_id, cfg.progress_every)
+        self.recent_success: deque[bool] = deque(maxlen=100)
+        self.learner_updates: int | None = None
+        self._progress_at = (time.monotonic(), 0)  # (time, env_steps) of the last progress line
         self._fetch: threading.Thread | None = None
         self._fetched: wire.Weights | None = None
 
@@ -244,6 +261,8 @@ class Actor:
         """True while this actor is ahead of what the learner can use (replay env actors are fast)."""
         for msg in self.learner_stats.drain():
             v = msg.values
+            if isinstance(v.get("updates"), int | float):
+                self.learner_updates = int(v["updates"])
             if "wanted_transitions" in v and "inserted" in v:
                 share = max(1, int(v.get("actors_live", 1)) or 1)
                 # What this actor stepped and has not shipped is not in `inserted` yet: without this, each
@@ -258,6 +277,25 @@ class Actor:
         if not self.learner_present():
             return False  # a learner seen before and gone: keep running into the drop-oldest buffer
         return self.steps_since_credit >= self.credit
+
+    def progress_figures(self, now: float | None = None) -> dict:
+        """The progress line's figures; env steps/s over the time since the previous call."""
+        now = time.monotonic() if now is None else now
+        t, steps = self._progress_at
+        self._progress_at = (now, self.env_steps)
+        version = self.policy.version
+        out = {"env_steps": self.env_steps, "env_steps_per_s": (self.env_steps - steps) / max(now - t, 1e-9),
+               "episodes": self.episodes,
+               "success_100": float(np.mean(self.recent_success)) if self.recent_success else float("nan"),
+               "epsilon": float(epsilon_for(self.cfg, self.policy)),
+               "weights": "none" if version == wire.NO_WEIGHTS else version}
+        if self.learner_updates is not None and version != wire.NO_WEIGHTS and not self.cfg.weights:
+            out["staleness"] = self.learner_updates - version
+        if not self.learner_present():
+            out["learner"] = "away"
+        if self.dropped_segments:
+            out["dropped_segments"] = self.dropped_segments
+        return out
 
     def handle_control(self) -> None:
         for msg in (m for inbox in self.control for m in inbox.drain()):
@@ -283,6 +321,8 @@ class Actor:
                 rate = (self.env_steps - steps_at_stats) / (now - last_stats)
                 self.pub_stats.put(wire.Stats(component=cfg.actor_id, values=self.stats(rate)).encode())
                 last_stats, steps_at_stats = now, self.env_steps
+            if self.progress.due(now):
+                self.progress.emit(**self.progress_figures(now))
             if self.buffer:
                 self.flush()  # the learner is back (or has just come up): send what waited for it
             if self.throttled():
@@ -313,6 +353,7 @@ class Actor:
                     rig=cfg.rig, actor=cfg.actor_id, episode=self.episodes, steps=t_in_episode,
                     episode_return=ep_return, success=bool(info["success"]), epsilon=eps,
                     weights_version=self.policy.version, start_pose=tuple(start_pose)).encode())
+                self.recent_success.append(bool(info["success"]))
                 self.episodes += 1
                 if cfg.max_episodes is not None and self.episodes >= cfg.max_episodes:
                     break
@@ -334,63 +375,67 @@ class Actor:
 
 
 def parse_args(argv=None) -> tuple[ActorConfig, argparse.Namespace]:
-    p = argparse.ArgumentParser(prog="python -m services.actor", description=__doc__.splitlines()[0])
+    """Every argument and file is checked here, before a session or an env exists (ops.cliargs)."""
+    p = cliargs.ArgumentParser(prog="python -m services.actor", description=__doc__.splitlines()[0])
     d = ActorConfig()
     p.add_argument("--rig", choices=["arm", "ptz"], default=d.rig)
     p.add_argument("--id", dest="actor_id", default=None,
                    help="unique component id (default actor-<index>; 'auto': actor-<hostname>, for scaled replicas)")
     p.add_argument("--env", choices=["replay", "sim", "corridor"], default=d.env)
-    p.add_argument("--dataset", default=None, help="capture .mcap for replay (default: captured on first use)")
-    p.add_argument("--persons", default=d.persons)
-    p.add_argument("--connect", action="append", default=None, help="Zenoh endpoint (default tcp/127.0.0.1:7447)")
+    p.add_argument("--dataset", type=cliargs.capture_file, default=None,
+                   help="capture .mcap for replay (default: captured on first use)")
+    p.add_argument("--persons", type=cliargs.persons, default=d.persons, help="person ids, e.g. 0-9,12")
+    p.add_argument("--connect", action="append", type=cliargs.endpoint, default=None,
+                   help="Zenoh endpoint (default tcp/127.0.0.1:7447)")
     p.add_argument("--mode", choices=["client", "peer"], default=d.mode)
-    p.add_argument("--index", type=int, default=d.index)
-    p.add_argument("--n-actors", type=int, default=d.n_actors)
+    p.add_argument("--index", type=cliargs.nonnegative_int, default=d.index)
+    p.add_argument("--n-actors", type=cliargs.positive_int, default=d.n_actors)
     p.add_argument("--epsilon", default=d.epsilon, type=epsilon_arg, help="linear | apex | a fixed value in [0, 1]")
     p.add_argument("--seed", type=int, default=d.seed)
-    p.add_argument("--weights", default=None, metavar="CHECKPOINT",
+    p.add_argument("--weights", type=cliargs.weights, default=None, metavar="CHECKPOINT",
                    help="act with this checkpoint (file, or the run folder of facefind train / the learner) "
                         "and ignore weights on the bus")
-    p.add_argument("--max-episodes", type=int, default=None)
+    p.add_argument("--max-episodes", type=cliargs.positive_int, default=None)
     p.add_argument("--evaluate", action="store_true", help="run as the evaluator (greedy, held-out starts)")
-    p.add_argument("--eval-every", type=int, default=5000, help="evaluator: every this many weights versions")
-    p.add_argument("--eval-persons", default=None, help="evaluator: held-out persons (default: --persons)")
-    p.add_argument("--episodes", type=int, default=100, help="evaluator: episodes per evaluation")
+    p.add_argument("--eval-every", type=cliargs.positive_int, default=5000,
+                   help="evaluator: every this many weights versions")
+    p.add_argument("--eval-persons", type=cliargs.persons, default=None,
+                   help="evaluator: held-out persons (default: --persons)")
+    from facefind_common.rl.augment import augment_arg
+
+    p.add_argument("--augment", type=augment_arg, default=None, metavar="KEY=VALUE,...",
+                   help="replay actors: augment states (brightness, contrast, noise_std, blur_sigma, shift_pad)")
+    p.add_argument("--randomise", type=cliargs.randomise, default=None, metavar="KEY=VALUE,...",
+                   help="sim actors: per-episode domain randomisation (facefind_common/sim/randomise.py)")
+    p.add_argument("--eval-variant", type=cliargs.variants, default=None,
+                   help="evaluator: capture variant(s) to evaluate on, e.g. 1 (ptz: the paper's test images)")
+    p.add_argument("--episodes", type=cliargs.positive_int, default=100, help="evaluator: episodes per evaluation")
     p.add_argument("--best-dir", type=Path, default=None, metavar="DIR",
                    help="evaluator: keep the best-evaluated weights here (facefind up: RUN/checkpoint/best)")
+    p.add_argument("--device", default="cpu", help="torch device of the policy: cpu (default), cuda, cuda:N, mps")
+    add_progress_flag(p)
     a = p.parse_args(argv)
-    if a.epsilon not in ("apex", "linear"):
-        try:
-            if not 0.0 <= float(a.epsilon) <= 1.0:
-                raise ValueError
-        except ValueError:
-            p.error(f"--epsilon must be apex, linear or a number in [0, 1], got {a.epsilon!r}")
-    from facefind_common.capture import parse_persons
+    from facefind_common.dqn import DeviceUnavailable, resolve_device
 
-    for flag, text in (("--persons", a.persons), ("--eval-persons", a.eval_persons)):
-        try:
-            if text is not None:
-                parse_persons(text)
-        except ValueError as e:
-            p.error(f"{flag} {text!r}: {e} (write ids like 0-9,12)")
-    if a.weights:
-        from facefind_common.checkpoint import CheckpointError, online_weights
-
-        try:
-            online_weights(a.weights)
-        except CheckpointError as e:
-            p.error(f"--weights: {e}")
-    if not 0 <= a.index < max(a.n_actors, 1):
-        p.error(f"--index {a.index} must lie in 0..{a.n_actors - 1}")
+    try:
+        resolve_device(a.device)
+    except DeviceUnavailable as e:
+        p.error(f"argument --device: {e}")
+    if a.index >= a.n_actors:
+        p.error(f"argument --index: {a.index} must lie in 0..{a.n_actors - 1} (--n-actors {a.n_actors})")
     if a.actor_id == "auto":
         from facefind_common.cli import socket_hostname
 
         a.actor_id = socket_hostname()
+    try:
+        bus.stats_key(a.rig, a.actor_id or "actor-0")
+    except ValueError as e:
+        p.error(f"argument --id: {e}")
     cfg = ActorConfig(rig=a.rig, actor_id=a.actor_id or ("evaluator" if a.evaluate else f"actor-{a.index}"),
-                      env=a.env, dataset=a.dataset, persons=a.persons,
+                      env=a.env, dataset=None if a.dataset is None else str(a.dataset), persons=a.persons,
                       connect=tuple(a.connect or ActorConfig.connect), mode=a.mode, index=a.index,
                       n_actors=a.n_actors, epsilon=a.epsilon, seed=a.seed, max_episodes=a.max_episodes,
-                      weights=a.weights)
+                      weights=a.weights, progress_every=a.progress_every, device=a.device)
     return cfg, a
 
 

@@ -6,6 +6,9 @@ and publishes an EvalResult with the Fig 7 probe Q-values. With `best_dir` (face
 RUN/checkpoint/best, where facefind train keeps its own) it also writes the weights of the best evaluation
 so far (success, then fewer steps) there: the curves are not monotone, and those are the ones to deploy
 (`--weights RUN/checkpoint/best`). A restarted evaluator keeps a better best it finds there.
+
+Its log: one line per evaluation as soon as it is done (iteration, success, steps, reward, gap, persons),
+and while it waits, a line every `progress_every` seconds naming the update it waits for.
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ import torch
 from facefind_common import bus, wire
 from facefind_common import checkpoint as ckpt
 from facefind_common.evaluate import evaluate, probe_start_ids, probe_states
+from facefind_common.ops.progress import DEFAULT_EVERY_S, ProgressLine
 
 from .actor import Policy
 
@@ -27,10 +31,11 @@ from .actor import Policy
 class Evaluator:
     def __init__(self, session, rig: str, env, *, eval_every: int = 5000, episodes: int = 100,
                  component: str = "evaluator", seed: int = 1234, persons: str | None = None,
-                 held_out: bool = False, best_dir: Path | None = None):
+                 held_out: bool = False, best_dir: Path | None = None, variants: str | None = None,
+                 progress_every: float = DEFAULT_EVERY_S, device: str = "cpu"):
         torch.set_num_threads(1)
         self.rig, self.env, self.eval_every, self.episodes, self.seed = rig, env, eval_every, episodes, seed
-        self.policy = Policy()
+        self.policy = Policy(device)
         self.counter = wire.DecodeCounter()
         self.weights = bus.WeightsSubscriber(session, rig, counter=self.counter)
         self.pub_eval = bus.declare_publisher(session, bus.eval_key(rig))
@@ -39,6 +44,7 @@ class Evaluator:
         self.session = session
         self.component = component
         self.persons, self.held_out = persons, held_out  # labels for the report's held-out-person result
+        self.variants = variants  # the capture variant(s) evaluated on (the paper's PTZ test images: 1)
         self.probes = probe_start_ids(env)
         self.probe_obs = probe_states(env, self.probes)
         self.next_milestone = 0  # evaluate the first weights seen at or past each multiple of eval_every
@@ -49,6 +55,7 @@ class Evaluator:
             self.best = ckpt.best_key(best_dir) if best_dir is not None else None
         except ckpt.CheckpointError as e:  # unreadable: the next evaluation's weights replace it
             print(f"{component}: ignoring the best weights kept in {best_dir}: {e}", flush=True)
+        self.progress = ProgressLine(component, progress_every)
         self.stop = threading.Event()
 
     def evaluate_now(self) -> wire.EvalResult:
@@ -58,7 +65,8 @@ class Evaluator:
         msg = wire.EvalResult(iteration=self.policy.version, avg_steps=res.avg_steps, avg_reward=res.avg_reward,
                               success_rate=res.success_rate, optimality_gap=res.gap if res.gap else float("nan"),
                               n_episodes=res.episodes, q_values=with_q.astype(np.float32),
-                              evaluator=self.component, persons=self.persons, held_out=self.held_out)
+                              evaluator=self.component, persons=self.persons, held_out=self.held_out,
+                              variants=self.variants)
         self.keep_if_best(res)  # before the result goes out: whoever sees it finds the weights already kept
         self.pub_eval.put(msg.encode())
         self.pub_stats.put(wire.Stats(component=self.component, values={
@@ -66,7 +74,17 @@ class Evaluator:
             "avg_reward": res.avg_reward, "oracle_steps": res.oracle_steps or float("nan"),
             "gap": res.gap or float("nan")}).encode())
         self.results.append(msg)
+        # Printed whatever --progress-every says: an evaluation is the one figure a user watches for.
+        self.progress.emit(iteration=res.iteration, success=float(res.success_rate), steps=float(res.avg_steps),
+                           reward=float(res.avg_reward), gap=float("nan") if res.gap is None else float(res.gap),
+                           persons=self.persons or "-", **({"held_out": "yes"} if self.held_out else {}))
         return msg
+
+    def idle_line(self) -> dict:
+        """The periodic line's figures while no new evaluation is due."""
+        version = self.policy.version
+        return {"waiting for update": self.next_milestone,
+                "weights": "none" if version == wire.NO_WEIGHTS else version, "evaluations": len(self.results)}
 
     def keep_if_best(self, res) -> None:
         kept = {"updates": self.policy.version, "success_rate": res.success_rate, "avg_steps": res.avg_steps,
@@ -83,6 +101,8 @@ class Evaluator:
 
     def run(self) -> None:
         while not self.stop.wait(0.05):
+            if self.progress.due():
+                self.progress.emit(**self.idle_line())
             new = self.weights.poll() or self.weights.offer(
                 bus.fetch_latest_weights(self.session, self.rig, timeout=0.5, counter=self.counter)
                 if self.policy.version == wire.NO_WEIGHTS else None)

@@ -4,7 +4,11 @@ One loop, never blocked by training for long (one update is milliseconds), so in
 Zenoh BLOCK put ever waits near its 5 s limit:
 
   drain the inbox -> replay;  while the replay ratio allows: sample, update;  every K updates publish the
-  weights;  every N updates and on SIGTERM checkpoint;  every second publish Stats (with the ingest credit).
+  weights;  every N updates and every S seconds checkpoint (tensor copies here, the write on a thread), and
+  on SIGTERM;  every stats_every_s publish Stats (with the ingest credit);  every --progress-every a log line.
+
+A restarted learner resumes from run_dir/checkpoint (weights, target, optimiser, counters, RNGs; not the
+replay, which it refills from the actors first): a crash loses at most --checkpoint-every-s of learning.
 
 Replay ratio = samples drawn / transitions inserted after the first learning_starts (batch 32, one update
 per env step = 32, the single-process default), enforced here so that learning does not change with the
@@ -21,7 +25,6 @@ weights (a new run id replaces any version).
 
 from __future__ import annotations
 
-import argparse
 import json
 import signal
 import sys
@@ -35,7 +38,16 @@ import torch
 
 from facefind_common import bus, wire
 from facefind_common import checkpoint as ckpt
-from facefind_common.dqn import DQNConfig, DQNLearner, linear_epsilon, make_replay, priority_beta
+from facefind_common.dqn import (
+    DeviceUnavailable,
+    DQNConfig,
+    DQNLearner,
+    linear_epsilon,
+    make_replay,
+    priority_beta,
+    resolve_device,
+)
+from facefind_common.ops.progress import ProgressLine, add_progress_flag
 from facefind_common.replay import Segment, SegmentError
 
 
@@ -47,11 +59,14 @@ class LearnerConfig:
     mode: str = "client"
     replay_ratio: float = 32.0  # samples per inserted transition = batch 32 / update_every 1, as facefind train
     publish_every: int = 100  # updates between weights messages (divides the evaluator's 5000)
-    checkpoint_every: int = 5_000
+    checkpoint_every: int = 5_000  # updates between checkpoints, and
+    checkpoint_every_s: float = 60.0  # seconds: a crash loses at most about this much learning (not the replay)
+    progress_every: float = 30.0  # seconds between progress lines in the log (0: none)
     stats_every_s: float = 0.25  # also the actors' throttle signal
     weights_dtype: str = "float32"
     max_updates: int | None = None
     inbox_capacity: int = 4096  # segments; ~20 transitions each
+    device: str = "cpu"  # torch device of the networks and the update (cpu, cuda, mps)
     dqn: DQNConfig = field(default_factory=DQNConfig)
 
 
@@ -61,7 +76,7 @@ class Learner:
         torch.set_num_threads(cfg.dqn.torch_threads)
         torch.manual_seed(cfg.dqn.seed)
         self.rng = np.random.default_rng(cfg.dqn.seed)
-        self.dqn = DQNLearner(cfg.dqn)
+        self.dqn = DQNLearner(cfg.dqn, cfg.device)
         self.replay = make_replay(cfg.dqn)
         self.counters = {"env_steps": 0, "episodes": 0, "incarnation": 0}
         ckpt_dir = cfg.run_dir / "checkpoint"
@@ -82,6 +97,12 @@ class Learner:
         self.members = bus.Membership(session, cfg.rig, on_change=self._on_member)
         self.token = bus.declare_alive(session, cfg.rig, "learner")
         self.stop = threading.Event()
+        self.writer = ckpt.BackgroundWriter(ckpt_dir)
+        self.last_checkpoint = (time.monotonic(), self.dqn.updates)
+        self.progress = ProgressLine("learner", every_s=cfg.progress_every)
+        self.published_version = -1
+        self.stats_values: dict = {}  # the last Stats published
+        self._progress_from = (time.monotonic(), self.dqn.updates)
         self.inserted = 0  # this incarnation
         self.updates_here = 0
         self.refused: dict[str, int] = {}
@@ -156,7 +177,7 @@ class Learner:
         if self.dqn.updates % self.cfg.publish_every == 0:
             self.publish_weights()
         if self.dqn.updates % self.cfg.checkpoint_every == 0:
-            self.save()
+            self.checkpoint()
 
     def publish_weights(self) -> None:
         # The actors' epsilon, as facefind train's: linear in the env steps taken in (all actors, all incarnations).
@@ -164,9 +185,33 @@ class Learner:
         self.weights_pub.publish(wire.Weights.from_state_dict(
             self.dqn.online.state_dict(), version=self.dqn.updates, run=self.run_id, dtype=self.cfg.weights_dtype,
             epsilon=eps))
+        self.published_version = self.dqn.updates
 
     def save(self) -> None:
+        """A checkpoint now, on this thread (on stop and on request)."""
+        self.writer.wait()
         ckpt.save(self.cfg.run_dir / "checkpoint", self.dqn, self.cfg.dqn.to_dict(), self.counters, self.rng)
+        self.last_checkpoint = (time.monotonic(), self.dqn.updates)
+
+    def checkpoint(self) -> None:
+        """A checkpoint written in the background: the loop pays for copying the tensors only (a few ms)."""
+        if self.writer.error is not None:
+            print(f"learner: checkpoint write failed: {self.writer.error}", flush=True)
+            self.writer.error = None
+        if self.writer.submit(*ckpt.snapshot(self.dqn, self.cfg.dqn.to_dict(), self.counters, self.rng)):
+            self.last_checkpoint = (time.monotonic(), self.dqn.updates)
+
+    def progress_line(self) -> None:
+        now, (t, n) = time.monotonic(), self._progress_from
+        values = self.stats_values
+        self.progress.emit(updates=self.dqn.updates, updates_per_s=(self.dqn.updates - n) / max(now - t, 1e-9),
+                           replay=values.get("replay_size", len(self.replay)),
+                           ratio=float(values.get("replay_ratio", 0.0)),
+                           loss=float(self.last.get("loss", float("nan"))),
+                           mean_q=float(self.last.get("mean_q", float("nan"))),
+                           epsilon=linear_epsilon(self.counters["env_steps"], self.cfg.dqn),
+                           weights=self.published_version, actors=values.get("actors_live", 0))
+        self._progress_from = (now, self.dqn.updates)
 
     def stats(self, dt: float, ingested: int, updates: int) -> dict:
         sampled = self.updates_here * self.cfg.dqn.batch_size
@@ -189,6 +234,7 @@ class Learner:
     def run(self) -> None:
         self.publish_weights()  # version = updates so far: actors and the evaluator start from it
         last_stats = time.monotonic()
+        self._progress_from = (last_stats, self.dqn.updates)
         ingested0, updates0 = self.inserted, self.updates_here
         while not self.stop.is_set():
             budget = self.update_budget()
@@ -201,7 +247,12 @@ class Learner:
             if now - last_stats >= self.cfg.stats_every_s:
                 values = self.stats(now - last_stats, self.inserted - ingested0, self.updates_here - updates0)
                 self.stats_pub.put(wire.Stats(component="learner", values=values).encode())
-                last_stats, ingested0, updates0 = now, self.inserted, self.updates_here
+                last_stats, ingested0, updates0, self.stats_values = now, self.inserted, self.updates_here, values
+            since, at = self.last_checkpoint
+            if now - since >= self.cfg.checkpoint_every_s and self.dqn.updates > at:
+                self.checkpoint()
+            if self.progress.due(now):
+                self.progress_line()
         self.save()
         self.publish_weights()
 
@@ -220,33 +271,53 @@ def _run_name(run_dir: Path) -> str:
 
 
 def parse_args(argv=None) -> LearnerConfig:
+    from facefind_common.ops import cliargs
     from facefind_common.train import parse_overrides
 
-    p = argparse.ArgumentParser(prog="python -m services.learner", description=__doc__.splitlines()[0])
+    p = cliargs.ArgumentParser(prog="python -m services.learner", description=__doc__.splitlines()[0])
     d = LearnerConfig()
     p.add_argument("--rig", choices=["arm", "ptz"], default=d.rig)
     p.add_argument("--run-dir", type=Path, default=d.run_dir, help="checkpoints live here; resumes if present")
-    p.add_argument("--connect", action="append", default=None)
+    p.add_argument("--connect", action="append", type=cliargs.endpoint, default=None,
+                   help="Zenoh endpoint (default tcp/127.0.0.1:7447)")
     p.add_argument("--mode", choices=["client", "peer"], default=d.mode)
-    p.add_argument("--replay-ratio", type=float, default=d.replay_ratio)
+    p.add_argument("--replay-ratio", type=cliargs.number_in(0.0, open_low=True), default=None,
+                   help="samples per inserted transition (default: batch_size / update_every, as facefind train)")
+    p.add_argument("--device", default=d.device, help="torch device: cpu (default), cuda, cuda:N or mps")
     p.add_argument("--publish-every", type=int, default=d.publish_every)
-    p.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every)
+    p.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every, metavar="UPDATES",
+                   help=f"checkpoint every this many updates (default {d.checkpoint_every})")
+    p.add_argument("--checkpoint-every-s", type=float, default=d.checkpoint_every_s, metavar="SECONDS",
+                   help=f"... and at least every this many seconds of learning (default {d.checkpoint_every_s:g})")
+    add_progress_flag(p)
     p.add_argument("--weights-dtype", choices=["float32", "float16"], default=d.weights_dtype)
-    p.add_argument("--max-updates", type=int, default=None)
-    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a DQNConfig field")
+    p.add_argument("--max-updates", type=cliargs.nonnegative_int, default=None)
+    p.add_argument("--set", action="append", type=cliargs.dqn_override, metavar="KEY=VALUE",
+                   help="override a DQNConfig field")
     a = p.parse_args(argv)
-    if a.replay_ratio <= 0:
+    try:
+        resolve_device(a.device)
+    except DeviceUnavailable as e:
+        p.error(f"argument --device: {e}")
+    if a.replay_ratio is not None and a.replay_ratio <= 0:
         p.error("--replay-ratio must be > 0")
     if a.publish_every < 1 or a.checkpoint_every < 1:
         p.error("--publish-every and --checkpoint-every must be >= 1")
+    if not a.checkpoint_every_s > 0:
+        p.error("argument --checkpoint-every-s: must be > 0")
+    if a.run_dir.exists() and not a.run_dir.is_dir():
+        p.error(f"argument --run-dir: {a.run_dir} is a file, not a folder")
     try:
         dqn = DQNConfig(**parse_overrides(a.set or []))
-    except ValueError as e:
-        p.error(str(e))
+    except ValueError as e:  # each --set passed on its own; together they did not
+        p.error(f"argument --set: {str(e).removeprefix('--set: ').removeprefix('--set ')}")
+    # batch 128 every 4 env steps draws the same 32 samples per transition as batch 32 every step
+    ratio = a.replay_ratio if a.replay_ratio is not None else dqn.batch_size / dqn.update_every
     return LearnerConfig(rig=a.rig, run_dir=a.run_dir, connect=tuple(a.connect or d.connect), mode=a.mode,
-                         replay_ratio=a.replay_ratio, publish_every=a.publish_every,
-                         checkpoint_every=a.checkpoint_every, weights_dtype=a.weights_dtype,
-                         max_updates=a.max_updates, dqn=dqn)
+                         replay_ratio=ratio, publish_every=a.publish_every,
+                         checkpoint_every=a.checkpoint_every, checkpoint_every_s=a.checkpoint_every_s,
+                         progress_every=a.progress_every, weights_dtype=a.weights_dtype,
+                         max_updates=a.max_updates, device=a.device, dqn=dqn)
 
 
 def main(argv=None) -> int:
@@ -254,7 +325,7 @@ def main(argv=None) -> int:
     cfg.run_dir.mkdir(parents=True, exist_ok=True)
     (cfg.run_dir / "learner.json").write_text(json.dumps(
         {**{k: str(v) for k, v in cfg.__dict__.items() if k != "dqn"}, "dqn": cfg.dqn.to_dict()}, indent=2))
-    with bus.open_session(cfg.mode, connect=cfg.connect) as session:
+    with bus.open_session(cfg.mode, connect=cfg.connect, role="learner") as session:
         learner = Learner(cfg, session)
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: learner.stop.set())
@@ -266,4 +337,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from facefind_common.ops.cliargs import guarded_main
+
+    sys.exit(guarded_main("python -m services.learner", main))

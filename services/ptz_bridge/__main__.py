@@ -22,6 +22,7 @@ from facefind_common import bus
 from facefind_common.cli import epsilon_arg
 from facefind_common.grid import ptz_grid
 from facefind_common.mdp import DetectorConfig
+from facefind_common.ops.progress import add_progress_flag
 from facefind_common.visca import MODELS, ViscaError
 from services.actor.actor import ActorConfig
 
@@ -33,6 +34,7 @@ log = logging.getLogger("services.ptz_bridge")
 
 DEFAULT_CAMERA = "visca-udp://127.0.0.1:52381"  # the emulator's (and Sony's) VISCA-over-IP port
 DEFAULT_VIDEO = "http://127.0.0.1:8080/stream.mjpg"  # the emulator's MJPEG stream
+PROG = "python -m services.ptz_bridge"
 
 
 def _slice(text: str) -> slice:
@@ -44,7 +46,9 @@ def _slice(text: str) -> slice:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m services.ptz_bridge", description=__doc__.splitlines()[0])
+    from facefind_common.ops import cliargs
+
+    p = cliargs.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
     p.add_argument("--camera", default=DEFAULT_CAMERA,
                    help="VISCA link: /dev/ttyUSB0, socket://h:p, visca-udp://h[:52381], visca-tcp://h:p "
                         f"(default {DEFAULT_CAMERA})")
@@ -52,7 +56,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"video: device index, /dev/videoN, rtsp:// or http:// MJPEG (default {DEFAULT_VIDEO})")
     p.add_argument("--mode", choices=("collect", "find", "sweep"), default="collect")
     g = p.add_argument_group("Zenoh (collect, find)")
-    g.add_argument("--connect", action="append", default=None, help="endpoint (default tcp/127.0.0.1:7447)")
+    g.add_argument("--connect", action="append", type=cliargs.endpoint, default=None,
+                   help="endpoint (default tcp/127.0.0.1:7447)")
     g.add_argument("--zenoh-mode", choices=("client", "peer"), default="client")
     g.add_argument("--id", default=COMPONENT, help=f"component id (default {COMPONENT})")
     g = p.add_argument_group("acting (collect)")
@@ -64,6 +69,12 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--weights", default=None, metavar="CHECKPOINT",
                    help="act with this checkpoint (file or run folder) instead of the learner's weights")
     g.add_argument("--max-episodes", type=int, default=None)
+    g.add_argument("--max-epsilon", type=cliargs.number_in(0.0, 1.0, what="an epsilon"),
+                   default=BridgeConfig.max_epsilon,
+                   help="the most epsilon the camera acts with; a higher one from the bus (the learner's schedule "
+                        f"starts at 1.0) is clamped, counted and logged (default {BridgeConfig.max_epsilon:g}: a "
+                        "real camera explores slowly, the sim actors explore for it)")
+    add_progress_flag(g)
     g = p.add_argument_group("camera")
     g.add_argument("--model", default="EVI-D70", choices=sorted(MODELS))
     g.add_argument("--address", type=int, default=1, choices=range(1, 8))
@@ -119,7 +130,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if not 0 <= args.index < max(args.n_actors, 1):  # before the camera moves, not at its first action
-        parser.error(f"--index {args.index} must lie in 0..{max(args.n_actors, 1) - 1}")
+        parser.error(f"argument --index {args.index} must lie in 0..{max(args.n_actors, 1) - 1} (--n-actors)")
+    if args.epsilon not in ("linear", "apex") and float(args.epsilon) > args.max_epsilon:
+        parser.error(f"argument --epsilon {args.epsilon} is above --max-epsilon {args.max_epsilon:g}")
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
     stop = threading.Event()
     previous = {}
@@ -144,20 +157,21 @@ def _run(args, stop: threading.Event) -> int:
         try:
             grid = sub_grid(grid, args.pan_slice, args.tilt_slice)
         except ValueError as e:
-            print(f"error: {e}", file=sys.stderr)
+            print(f"{PROG}: error: argument --pan-slice/--tilt-slice: {e}", file=sys.stderr)
             return 2
     if args.weights:
         from facefind_common.checkpoint import CheckpointError, online_weights
+        from facefind_common.rl.pretrained import resolve_weights
 
-        try:
-            online_weights(args.weights)  # before the camera moves: a bad file is the user's to fix
-        except CheckpointError as e:
-            print(f"error: --weights: {e}", file=sys.stderr)
+        try:  # before the camera moves: a bad file is the user's to fix (pretrained:ptz names the shipped one)
+            online_weights(resolve_weights(args.weights))
+        except (CheckpointError, FileNotFoundError) as e:
+            print(f"{PROG}: error: argument --weights: {e}", file=sys.stderr)
             return 2
     try:
         open_transport(args.camera)  # a malformed URL will not get better by retrying
     except ValueError as e:
-        print(f"error: --camera: {e}", file=sys.stderr)
+        print(f"{PROG}: error: argument --camera: {e}", file=sys.stderr)
         return 2
     torch.set_num_threads(1)  # one 84x84 frame per step: more threads only cost the other services CPU
     timeout = args.connect_timeout if args.connect_timeout is not None else (30.0 if args.mode == "sweep" else None)
@@ -177,9 +191,10 @@ def _run(args, stop: threading.Event) -> int:
         actor_cfg = ActorConfig(rig=RIG, actor_id=args.id, env="camera",
                                 connect=tuple(args.connect or ActorConfig.connect), mode=args.zenoh_mode,
                                 index=args.index, n_actors=args.n_actors, epsilon=args.epsilon, seed=args.seed,
-                                max_episodes=args.max_episodes, weights=args.weights)
-        with bus.open_session(actor_cfg.mode, connect=actor_cfg.connect) as session:
-            bridge = Bridge(actor_cfg, session, world, BridgeConfig())
+                                max_episodes=args.max_episodes, weights=args.weights,
+                                progress_every=args.progress_every)
+        with bus.open_session(actor_cfg.mode, connect=actor_cfg.connect, role="bridge") as session:
+            bridge = Bridge(actor_cfg, session, world, BridgeConfig(max_epsilon=args.max_epsilon))
             bridge.stop = stop
             try:
                 bridge.run() if args.mode == "collect" else bridge.run_find()
@@ -193,4 +208,6 @@ def _run(args, stop: threading.Event) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from facefind_common.ops.cliargs import guarded_main
+
+    sys.exit(guarded_main(PROG, main))

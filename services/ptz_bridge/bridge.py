@@ -11,12 +11,15 @@ Three layers, each usable on its own (the tests drive the first two directly):
     a timeout, error or wrong pose is retried with an absolute move (idempotent, unlike a relative one),
     a dropped link is reconnected; when that fails the world raises CameraStuck;
   * the observation is a frame that arrived after the move completed (frames.fresh_frame), never a
-    buffered one; a video that stalls or freezes raises CameraStuck too.
+    buffered one; a video that stalls or freezes raises CameraStuck too;
+  * `start_here` starts an episode where the camera points (position inquiry, nearest grid pose), moving
+    it only when it is off the grid by more than the tolerance: find mode, wherever the camera was left.
 - `run_episode`: one episode with any action chooser. A CameraStuck ends it as "aborted": the verified
   steps are kept, the unreached one is dropped, and it is neither a success nor a failure of the policy.
 - `Bridge`: the actor around it (subclass of services.actor.actor.Actor: same Policy, epsilon, weights
   subscription, learner-away buffer and keys, component id `bridge`), with the collect loop, the find
-  queryable and Stats; `sweep` writes a capture dataset of the grid.
+  queryable, Stats and the log's progress line; epsilon is capped at BridgeConfig.max_epsilon whatever
+  the bus says; `sweep` writes a capture dataset of the grid.
 
 Pan sign: the MDP's pose is the sim's (pan + turns left, sim/rigs.py); VISCA pans right for +. The world
 maps pose pan q to VISCA units pan_sign * q (default -1), so sim and camera experience mean the same.
@@ -276,13 +279,39 @@ class CameraWorld:
         self.t = 0
         return self._go(flat, relative=False)[0]
 
-    def locate(self) -> int:
-        """The grid pose nearest to where the camera is now (position inquiry)."""
+    def nearest(self, units: tuple[int, int]) -> int:
+        """The grid pose nearest to a camera position in VISCA units."""
+        d = [(u[0] - units[0]) ** 2 + (u[1] - units[1]) ** 2 for u in self.units]
+        return int(np.argmin(d))
+
+    def _inquire(self) -> tuple[int, int]:
         pos = self._position()
         if pos is None:
             raise CameraStuck("camera_timeout", "no answer to the position inquiry")
-        d = [(u[0] - pos[0]) ** 2 + (u[1] - pos[1]) ** 2 for u in self.units]
-        return int(np.argmin(d))
+        return pos
+
+    def start_here(self) -> tuple[Observation, tuple[int, int], bool]:
+        """Start an episode where the camera points, whoever pointed it there: the position inquiry says
+        where that is, and the episode starts at the nearest grid pose. The camera is not moved when it is
+        within tolerance_units of that pose (the frame is one that arrived after the inquiry, and a second
+        inquiry after it checks that the camera did not move meanwhile); otherwise, or when it was moving,
+        an absolute move takes it there first. Returns (observation, the inquired units, moved to the grid)."""
+        self.t = 0
+        pos = self._inquire()
+        flat = self.nearest(pos)
+        if self._reached(pos, self.units[flat]):
+            try:
+                obs = self._observe(flat, pos, time.monotonic(), None)
+                after = self._inquire()
+            except CameraStuck:
+                self.flat, self.obs = None, None
+                raise
+            if self._reached(after, self.units[flat]):
+                return obs, pos, False
+            self.counters["moved_while_located"] += 1
+            flat = self.nearest(after)  # someone else is moving it: take it to the grid from where it is now
+        self.counters["moves_to_grid"] += 1
+        return self._go(flat, relative=False)[0], pos, True
 
     def step(self, action: int) -> StepResult:
         """Table 1 action `action` from the current pose; CameraStuck if the camera fails."""
@@ -387,6 +416,16 @@ class BridgeConfig:
     recover_backoff_s: float = 1.0  # between recovery attempts after an abort, doubling up to 30 s
     find_max_steps: int = MAX_STEPS  # a find query's default (?max_steps= overrides it)
     timing_window: int = 200  # steps the step-time figures in Stats are taken over
+    # The most epsilon the bridge acts with, whatever the weights on the bus carry (the learner's schedule
+    # starts at 1.0; a rogue publisher could send anything in [0, 1]). A real camera takes about a second a
+    # step and its steps are a small share of the replay: the sim actors do the broad random exploration,
+    # the camera's experience is worth more near the policy, and random pans at full speed are what wears a
+    # PTZ head and annoys the person in front of it. Higher values are clamped, counted and logged.
+    max_epsilon: float = 0.5
+
+    def __post_init__(self):
+        if not 0.0 <= self.max_epsilon <= 1.0:
+            raise ValueError(f"max_epsilon {self.max_epsilon} is not in [0, 1]")
 
 
 class Bridge(Actor):
@@ -402,16 +441,37 @@ class Bridge(Actor):
         self.successes = 0
         self.aborted: collections.Counter[str] = collections.Counter()
         self.finds = 0
+        self.recent_finds: collections.deque[bool] = collections.deque(maxlen=100)  # successes, aborts left out
+        self.greedy_only = False  # find mode: no epsilon-greedy action is ever taken (the progress line says so)
         self.timing: dict[str, collections.deque] = {
             k: collections.deque(maxlen=config.timing_window) for k in ("step_s", "move_s", "frame_s", "frames")}
         self._last_stats = time.monotonic()
         self._steps_at_stats = 0
         self._recover_backoff = config.recover_backoff_s
         self._failed = False  # the last episode or start was aborted: recover before the next one
+        self.epsilon_clamped_actions = 0  # actions chosen with an epsilon cut down to max_epsilon
+        self.epsilon_clamped_versions = 0  # weights versions whose epsilon was above it
+        self._clamp_logged_version: int | None = None
 
     # -- acting ------------------------------------------------------------------------------------------------
-    def choose_epsilon_greedy(self, obs: Observation) -> tuple[int, int]:
+    def epsilon(self) -> tuple[float, bool]:
+        """(the epsilon to act with, whether it was clamped): epsilon_for (--epsilon, or the learner's schedule
+        as the weights on the bus carry it) capped at max_epsilon."""
         eps = epsilon_for(self.cfg, self.policy)
+        if eps <= self.config.max_epsilon:  # NaN compares False: clamped too
+            return eps, False
+        return self.config.max_epsilon, True
+
+    def choose_epsilon_greedy(self, obs: Observation) -> tuple[int, int]:
+        eps, clamped = self.epsilon()
+        if clamped:
+            self.epsilon_clamped_actions += 1
+            if self._clamp_logged_version != self.policy.version:  # one line per weights version, not per step
+                self._clamp_logged_version = self.policy.version
+                self.epsilon_clamped_versions += 1
+                log.warning("epsilon %.3f (weights version %d, run %s) is above the bridge's ceiling: acting "
+                            "with %.3f (--max-epsilon)", epsilon_for(self.cfg, self.policy), self.policy.version,
+                            self.policy.run or "-", eps)
         if self.rng.random() < eps:
             return int(self.rng.integers(8)), self.policy.version
         return int(self.policy.act(obs.state[None])[0]), self.policy.version
@@ -469,10 +529,11 @@ class Bridge(Actor):
         else:
             self.episodes += 1
             self.successes += ep.outcome == "success"
+            self.recent_success.append(ep.outcome == "success")
             self.pub_episodes.put(wire.EpisodeStats(
                 rig=self.cfg.rig, actor=self.cfg.actor_id, episode=self.episode_id, steps=len(ep.steps),
                 episode_return=ep.episode_return, success=ep.outcome == "success",
-                epsilon=epsilon_for(self.cfg, self.policy), weights_version=self.policy.version,
+                epsilon=self.epsilon()[0], weights_version=self.policy.version,
                 start_pose=ep.start.pose, env_steps_per_s=len(ep.steps) / max(ep.wall_s, 1e-9),
                 real=True).encode())
         self.episode_id += 1
@@ -487,7 +548,11 @@ class Bridge(Actor):
     def stats(self, rate: float) -> dict:
         out = super().stats(rate)
         cam = self.world.camera.stats
+        eps, _ = self.epsilon()
         out.update({
+            "epsilon": eps, "epsilon_asked": epsilon_for(self.cfg, self.policy), "max_epsilon": self.config.max_epsilon,
+            "epsilon_clamped_actions": self.epsilon_clamped_actions,
+            "epsilon_clamped_versions": self.epsilon_clamped_versions,
             "real": True, "successes": self.successes, "aborted_episodes": sum(self.aborted.values()),
             **{f"aborted/{k}": v for k, v in sorted(self.aborted.items())},
             **{f"world/{k}": v for k, v in sorted(self.world.counters.items())},
@@ -509,21 +574,49 @@ class Bridge(Actor):
         return out
 
     def maybe_publish_stats(self, force: bool = False) -> None:
+        """Stats on the bus every stats_every_s, and the log's progress line every progress_every s."""
         now = time.monotonic()
         if force or now - self._last_stats >= self.cfg.stats_every_s:
             rate = (self.env_steps - self._steps_at_stats) / max(now - self._last_stats, 1e-9)
             self.pub_stats.put(wire.Stats(component=self.cfg.actor_id, values=self.stats(rate)).encode())
             self._last_stats, self._steps_at_stats = now, self.env_steps
+        if self.progress.due(now):
+            self.progress.emit(**self.progress_figures(now))
+
+    def progress_figures(self, now: float | None = None) -> dict:
+        """The actor's figures (env steps/s, episodes, success of the last 100, epsilon, weights, staleness
+        against the learner's updates when its Stats reach us), with the bridge's epsilon and camera pose."""
+        for msg in self.learner_stats.drain():  # the bridge takes no ingest credit: only `updates` is read
+            if isinstance(msg.values.get("updates"), int | float):
+                self.learner_updates = int(msg.values["updates"])
+        out = super().progress_figures(now)
+        eps, clamped = self.epsilon()
+        out["epsilon"] = "greedy" if self.greedy_only else eps
+        if not self.greedy_only and (clamped or self.epsilon_clamped_actions):
+            out["epsilon_clamped"] = self.epsilon_clamped_actions
+        if self.aborted:
+            out["aborted"] = sum(self.aborted.values())
+        if self.finds:
+            out["finds"] = self.finds
+            out["find_success_100"] = float(np.mean(self.recent_finds)) if self.recent_finds else float("nan")
+        obs = self.world.obs
+        out["pan"], out["tilt"] = ("-", "-") if obs is None else obs.units  # VISCA units, as the camera said
+        return out
 
     # -- find --------------------------------------------------------------------------------------------------
     def find(self, max_steps: int | None = None) -> dict:
-        """One greedy episode from (the grid pose nearest to) the current pose; the reply as a dict."""
+        """One greedy episode from the grid pose nearest to where the camera points now (CameraWorld.start_here:
+        asked with the position inquiry at every find, so a move by another controller, the remote or an
+        operator counts); the reply as a dict. Poses: `*_pose` in the MDP's radians (pan + turns left, as in
+        the sim), `*_pose_units` in VISCA units as the camera reported them; `located_pose_units` is where
+        the camera pointed when the query came, `moved_to_grid` whether a move to the grid came first (the
+        steps are counted from the start pose either way)."""
         self.finds += 1
         world = self.world
         saved = world.config
         try:
             world.config = dataclasses.replace(saved, max_steps=max_steps or self.config.find_max_steps)
-            start = world.reset(world.locate() if world.flat is None else world.flat)
+            start, located, moved = world.start_here()
             if start.success:
                 ep = Episode(start, outcome="success", reason="already_centred")
             else:
@@ -533,12 +626,17 @@ class Bridge(Actor):
                     "weights_version": self.policy.version}
         finally:
             world.config = saved
+        self.recent_finds.append(ep.outcome == "success")
         final = ep.final
         ok, jpeg = cv2.imencode(".jpg", cv2.cvtColor(final.frame.rgb, cv2.COLOR_RGB2BGR))
         return {
             "success": ep.outcome == "success", "outcome": ep.outcome, "reason": ep.reason, "steps": len(ep.steps),
-            "return": ep.episode_return, "actions": ep.actions, "start_pose": list(start.pose),
+            "return": ep.episode_return, "actions": ep.actions,
+            "located_pose_units": list(located), "moved_to_grid": moved,
+            "start_pose": list(start.pose), "start_pose_units": list(start.units),
+            "start_index": list(world.grid.unflat(start.flat)),
             "final_pose": list(final.pose), "final_pose_units": list(final.units),
+            "final_index": list(world.grid.unflat(final.flat)),
             "ratio": final.ratio, "face_box": None if final.box is None else list(final.box),
             "weights_version": self.policy.version, "jpeg": jpeg.tobytes() if ok else b"",
         }
@@ -611,6 +709,7 @@ class Bridge(Actor):
 
     def run_find(self) -> None:
         """Find mode: answer find queries until stopped."""
+        self.greedy_only = True
         while not self.stop.is_set():
             self.poll_weights()
             self.handle_control()

@@ -21,11 +21,16 @@ Video: GET /stream.mjpg (multipart/x-mixed-replace, what cv2.VideoCapture reads)
 Control (same HTTP port): GET /state (JSON), POST /inject?fault=drop&count=2[&match=ack][&seconds=0.5]
 [&code=0x41], POST /clear. In process: CameraEmulator.inject(fault, count, ...).
 
-FrameSource: any callable frame_fn(pan_rad, tilt_rad) -> HxWx3 uint8 RGB. It is called from one producer
-thread at up to `fps` (only while someone watches), with the pose the camera has at that instant; it must
-return within a frame period or the stream slows down. An exception in it is logged and counted, and the
-last good frame is sent again. The built-in TestPattern draws a world grid, a marker at home and (scene
-'face') a face that move with the pose, plus a machine-readable pose stamp (stamp_pose/read_pose_stamp).
+FrameSource: any callable frame_fn(pan_rad, tilt_rad) -> HxWx3 uint8 RGB, a function of the pose. One
+producer thread sends frames at `fps` while someone watches; it calls frame_fn only when the pose changed
+since the frame it holds (or for the first frame), with the pose the camera has at that instant, and sends
+the held, already encoded JPEG otherwise: a camera that stands still costs no render and no encode (the
+`renders` and `frames_served` counters in /state show it). `motion_fps` (0: off) also limits the renders
+while the camera moves; the pose it arrives at is rendered at the first frame after the arrival. frame_fn
+must return within a frame period or the stream slows down. An exception in it is logged and counted, the
+last good frame is sent again and the pose is rendered again at the next frame. The built-in TestPattern
+draws a world grid, a marker at home and (scene 'face') a face that move with the pose, plus a
+machine-readable pose stamp (stamp_pose/read_pose_stamp).
 """
 
 from __future__ import annotations
@@ -118,6 +123,7 @@ class EmulatorConfig:
     width: int = 640
     height: int = 480
     fps: float = 30.0
+    motion_fps: float = 0.0  # renders a second while the camera moves (0: every frame); arrival renders at once
     jpeg_quality: int = 80
     scene: str = "pattern"  # built-in frame source: 'pattern' or 'face' (pattern with a face in the world)
     stamp_pose: bool | None = None  # None: stamp the built-in pattern only
@@ -270,6 +276,13 @@ class CameraCore:
         with self._cond:
             t = time.monotonic()
             return round(self.pan.at(t)), round(self.tilt.at(t))
+
+    def pose_and_motion(self) -> tuple[int, int, bool]:
+        """(pan, tilt, still moving towards its target) at one instant."""
+        with self._cond:
+            t = time.monotonic()
+            pan, tilt = self.pan.at(t), self.tilt.at(t)
+            return round(pan), round(tilt), pan != self.pan.target or tilt != self.tilt.target
 
     def zoom_units(self) -> int:
         with self._cond:
@@ -738,12 +751,16 @@ class _VideoServer:
         cfg = emulator.config
         self.emulator, self.frame_fn, self.stamp = emulator, frame_fn, stamp
         self.period, self.quality = 1.0 / cfg.fps, cfg.jpeg_quality
+        self.motion_period = 1.0 / cfg.motion_fps if cfg.motion_fps > 0 else 0.0
+        self._rendered_at = -math.inf
         self._cond = threading.Condition()
         self._watchers = 0
         self._index = 0
         self._jpeg: bytes | None = None
+        self._jpeg_pose: tuple[int, int] | None = None  # the pose (units) self._jpeg shows
         self._running = True
         self.frame_errors = 0
+        self.renders = 0  # frame_fn calls that produced a frame
         self._httpd = ThreadingHTTPServer((host, port), _handler_for(self))
         self._httpd.daemon_threads = True
         self.port = self._httpd.server_address[1]
@@ -753,9 +770,8 @@ class _VideoServer:
         self._serve.start()
         self._produce.start()
 
-    def _render(self) -> bytes | None:
+    def _render(self, pan: int, tilt: int) -> bytes | None:
         core = self.emulator.core
-        pan, tilt = core.pose_units()
         try:
             rgb = self.frame_fn(core.model.units_to_rad(pan), core.model.units_to_rad(tilt))
             rgb = np.ascontiguousarray(rgb)
@@ -768,6 +784,7 @@ class _VideoServer:
                                    [cv2.IMWRITE_JPEG_QUALITY, self.quality])
             if not ok:
                 raise ValueError("JPEG encoding failed")
+            self.renders += 1
             return buf.tobytes()
         except Exception:  # a broken frame source must not take the camera down
             self.frame_errors += 1
@@ -789,7 +806,21 @@ class _VideoServer:
                 time.sleep(delay)
             next_t = max(next_t + self.period, time.monotonic())
             frozen = self.emulator.faults.take_freeze() and self._jpeg is not None
-            jpeg = self._jpeg if frozen else (self._render() or self._jpeg)
+            pan, tilt, moving = self.emulator.core.pose_and_motion()
+            pose = (pan, tilt)
+            # While the camera moves, at most motion_fps renders (nobody acts on a frame taken on the way); the
+            # pose it arrives at is rendered at the first frame after the arrival, so no frame after a
+            # completion is older than it would be without the limit.
+            throttled = moving and time.monotonic() - self._rendered_at < self.motion_period
+            if frozen or (self._jpeg is not None and (pose == self._jpeg_pose or throttled)):
+                jpeg = self._jpeg  # frozen, standing still or throttled: the held frame, no render, no encode
+            else:
+                self._rendered_at = time.monotonic()
+                jpeg = self._render(*pose)
+                if jpeg is None:  # the source failed: send the last good frame, render again next time
+                    jpeg = self._jpeg
+                else:
+                    self._jpeg_pose = pose
             if jpeg is None:
                 continue
             with self._cond:
@@ -1015,7 +1046,8 @@ class CameraEmulator:
             "pan_rad": self.core.model.units_to_rad(pan), "tilt_rad": self.core.model.units_to_rad(tilt),
             "busy_sockets": self.core.busy_sockets(), "faults": self.faults.snapshot(),
             "counters": dict(self.core.counters), "urls": self.urls, "time_scale": self.core.time_scale,
-            "frame_errors": video.frame_errors if video else 0,
+            "frame_errors": video.frame_errors if video else 0, "renders": video.renders if video else 0,
+            "frames_served": video.index if video else 0,
             "uptime_s": round(time.monotonic() - self._started_at, 3),
         }
 
@@ -1048,6 +1080,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--time-scale", type=float, default=1.0, help="multiply move times (0.1 = 10x faster)")
     p.add_argument("--size", default="640x480", help="video WIDTHxHEIGHT")
     p.add_argument("--fps", type=float, default=30.0)
+    p.add_argument("--motion-fps", type=float, default=0.0,
+                   help="renders a second while the camera moves (default 0: every frame); the pose it arrives "
+                        "at is always rendered at the next frame")
     p.add_argument("--jpeg-quality", type=int, default=80)
     p.add_argument("--scene", default="pattern", choices=("pattern", "face"))
     g = p.add_argument_group("fault injection at start (the control API adds more at run time)")
@@ -1078,8 +1113,8 @@ def main(argv: list[str] | None = None, frame_fn=None) -> int:
     cfg = EmulatorConfig(
         model=MODELS[args.model], address=args.address, host=args.host, serial_port=args.serial_port,
         tcp_port=args.tcp_port, udp_port=args.udp_port, http_port=args.http_port, baud=args.baud,
-        time_scale=args.time_scale, width=width, height=height, fps=args.fps, jpeg_quality=args.jpeg_quality,
-        scene=args.scene)
+        time_scale=args.time_scale, width=width, height=height, fps=args.fps, motion_fps=args.motion_fps,
+        jpeg_quality=args.jpeg_quality, scene=args.scene)
     emulator = CameraEmulator(cfg, frame_fn=frame_fn)
     for fault, count, params in (("drop", args.drop_replies, {}),
                                  ("delay", args.delay_replies, {"seconds": args.delay_s}),

@@ -2,7 +2,9 @@
 
 import sys
 
+from facefind_common.ops.cliargs import guarded_main
+
 from .recorder import main
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(guarded_main("python -m services.recorder", main))

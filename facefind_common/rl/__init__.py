@@ -1,0 +1,1 @@
+"""Learning extras: state augmentation (augment.py) and the shipped pretrained weights (pretrained.py)."""

@@ -1,0 +1,1 @@
+"""The live view: Foxglove WebSocket server of the running system (liveview.py)."""

@@ -1,0 +1,545 @@
+"""The live view: the running system in Foxglove or Lichtblick over a WebSocket (the official foxglove-sdk).
+
+    bus (client, role operator) --Inbox (bounded, drop+count)--> main loop --foxglove channels--> ws://host:8765
+        transitions/<src>  -> FramePacer (newest segment per source, at most max_fps frames/s) -> image,
+                              annotations, step
+        stats/<c>, episodes/<a>, eval -> <key>/plot (flat JSON, the recorder's mirror topics and schema)
+        liveliness                    -> membership (join/leave events) and membership/live (who is alive)
+        weights (RingChannel(1))      -> a Q-network, reloaded at most every weights_every_s, for step.q_values
+
+Topics, per source <src> (an actor's or the bridge's id):
+- `facefind/<rig>/transitions/<src>/image`: foxglove.CompressedImage, the 84x84 state as JPEG (protobuf).
+- `facefind/<rig>/transitions/<src>/annotations`: foxglove.ImageAnnotations: the face box, the image centre
+  (cross), the tau circle (radius tau * (H + W) = 10.5 px of the 84x84 state) and the chosen action as text;
+  box and circle are green when the face centre lies inside the circle (box red, circle yellow otherwise).
+- `facefind/<rig>/transitions/<src>/step`: JSON: episode, step, action (1-8, Table 1), reward, terminated,
+  truncated, weights_version acted with, the 8 Q-values of the view's own network and its version, the
+  centring ratio; poses, and for the bridge (real=True) pan/tilt in radians and EVI-D70 VISCA units and the
+  soft limits.
+The recorder writes `<key>/image` with the same schema name and `<key>/plot` with the same JSON, so one layout
+(docs/foxglove-layout.json) opens a recording too; `facefind replay FILE` feeds this view from a recording.
+
+Never slowing learning: the Zenoh callbacks only copy into bounded queues (full: the sample is dropped and
+counted); frames are paced per source (a newer segment replaces one not yet shown: dropped, never queued);
+nothing is encoded for a channel that no client subscribes to; and the SDK keeps at most `backlog` messages
+per client, dropping the oldest for a slow one. Its own figures go to its log (the operator role publishes
+nothing on the bus but control).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import foxglove
+import numpy as np
+import zenoh
+from foxglove.channels import CompressedImageChannel, ImageAnnotationsChannel
+from foxglove.messages import (
+    CircleAnnotation,
+    Color,
+    CompressedImage,
+    ImageAnnotations,
+    Point2,
+    PointsAnnotation,
+    PointsAnnotationType,
+    TextAnnotation,
+    Timestamp,
+)
+
+from facefind_common import bus, wire
+from facefind_common.mcaplog import EVENT_SCHEMA, EVENT_SCHEMA_NAME, STATS_SCHEMA, STATS_SCHEMA_NAME, stats_json
+from facefind_common.mdp import ACTIONS, STATE_SIZE, TAU
+from facefind_common.ops.progress import DEFAULT_EVERY_S, ProgressLine
+from services.recorder.recorder import plot_values  # the recorder's mirror: the same JSON live and recorded
+
+SIDE = STATE_SIZE  # the state is SIDE x SIDE pixels
+TAU_RADIUS = TAU * (SIDE + SIDE)  # D / (H + W) <= tau: a circle of tau * (H + W) pixels around the centre
+
+GREEN = Color(r=0.1, g=0.9, b=0.2, a=1.0)
+RED = Color(r=0.95, g=0.2, b=0.2, a=1.0)
+YELLOW = Color(r=1.0, g=0.85, b=0.1, a=1.0)
+WHITE = Color(r=1.0, g=1.0, b=1.0, a=1.0)
+SHADE = Color(r=0.0, g=0.0, b=0.0, a=0.6)
+NONE = Color(r=0.0, g=0.0, b=0.0, a=0.0)
+
+
+@dataclass(frozen=True)
+class LiveViewConfig:
+    rig: str = "ptz"
+    connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+    host: str = "127.0.0.1"  # 0.0.0.0 in a container, where Compose publishes the port on 127.0.0.1 only
+    port: int = 8765
+    max_fps: float = 10.0  # frames per second per source, at most
+    weights_every_s: float = 2.0  # reload the Q-network from the newest weights at most this often
+    q_values: bool = True  # run the network on the frames shown (only while a client subscribes to step)
+    backlog: int = 64  # messages the SDK buffers per client; past that it drops the oldest
+    jpeg_quality: int = 80  # the recorder's mirror quality
+    inbox: int = 16  # transitions segments waiting for the main loop; past that dropped (counted)
+    progress_every_s: float = DEFAULT_EVERY_S
+    server_name: str = "facefind live view"
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Topics: the recorder's mirror names (<key>/image, <key>/plot, <rig>/membership) plus the view's own
+
+
+def image_topic(rig: str, source: str) -> str:
+    return f"{bus.transitions_key(rig, source)}/image"
+
+
+def annotations_topic(rig: str, source: str) -> str:
+    return f"{bus.transitions_key(rig, source)}/annotations"
+
+
+def step_topic(rig: str, source: str) -> str:
+    return f"{bus.transitions_key(rig, source)}/step"
+
+
+def plot_topic(key: str) -> str:
+    return f"{key}/plot"
+
+
+def membership_topic(rig: str) -> str:
+    return f"{bus.ROOT}/{rig}/membership"
+
+
+def live_topic(rig: str) -> str:
+    return f"{membership_topic(rig)}/live"
+
+
+STEP_SCHEMA_NAME = "facefind.LiveStep"
+STEP_SCHEMA = {"title": STEP_SCHEMA_NAME, "type": "object", "description": "one step of an actor or the bridge"}
+LIVE_SCHEMA_NAME = "facefind.Membership"
+LIVE_SCHEMA = {"title": LIVE_SCHEMA_NAME, "type": "object",
+               "properties": {"live": {"type": "array", "items": {"type": "string"}}, "count": {"type": "integer"}}}
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Pacing: the newest segment per source, played out at most max_fps frames per second
+
+
+@dataclass
+class _Playing:
+    msg: wire.Transitions
+    next_frame: int = 0
+    last_emit: float = -math.inf
+
+    @property
+    def end(self) -> int:
+        """Frames to show: a segment's last frame is the next segment's first, unless the episode ends there."""
+        ended = bool(self.msg.terminated[-1] or self.msg.truncated[-1])
+        return len(self.msg.frames) if ended else len(self.msg.frames) - 1
+
+
+@dataclass
+class FramePacer:
+    """Per source, the newest Transitions segment and the next of its frames to show. `offer` replaces a
+    segment whose frames are not all shown yet (they count as `dropped_frames`): a viewer sees the present,
+    never a growing queue. `due(now)` returns (source, segment, frame index) for each source whose next frame
+    is due, at most one per source per 1/max_fps seconds."""
+
+    max_fps: float
+    playing: dict[str, _Playing] = field(default_factory=dict)
+    shown_frames: int = 0
+    dropped_frames: int = 0
+
+    def offer(self, msg: wire.Transitions) -> None:
+        old = self.playing.get(msg.actor)
+        if old is not None:
+            self.dropped_frames += max(0, old.end - old.next_frame)
+        self.playing[msg.actor] = _Playing(msg, 0, -math.inf if old is None else old.last_emit)
+
+    def due(self, now: float) -> list[tuple[str, wire.Transitions, int]]:
+        out = []
+        gap = 1.0 / self.max_fps
+        for source, p in self.playing.items():
+            if p.next_frame < p.end and now - p.last_emit >= gap:
+                out.append((source, p.msg, p.next_frame))
+                p.next_frame += 1
+                p.last_emit = now
+                self.shown_frames += 1
+        return out
+
+
+# ---------------------------------------------------------------------------------------------------------
+# What one frame shows
+
+
+def action_label(rig: str, action: int) -> str:
+    """Table 1's row (1-based) and what it does, for the wire's 0-based action index."""
+    table = ACTIONS.get(rig, ())
+    return f"a{action + 1}: {table[action].label}" if 0 <= action < len(table) else f"a{action + 1}"
+
+
+def face_box(msg: wire.Transitions, i: int) -> tuple[float, float, float, float] | None:
+    """The face box of frame i in state pixels (x, y, w, h), or None (none detected or none sent)."""
+    if msg.faces is None:
+        return None
+    box = msg.faces[i]
+    if np.isnan(box).any():
+        return None
+    x, y, w, h = (float(v) * SIDE for v in box)
+    return x, y, w, h
+
+
+def centring_ratio(box: tuple[float, float, float, float] | None) -> float | None:
+    """D / (H + W) of the 84x84 state: the MDP's criterion when the full frame is square."""
+    if box is None:
+        return None
+    x, y, w, h = box
+    return math.hypot(x + w / 2 - SIDE / 2, y + h / 2 - SIDE / 2) / (SIDE + SIDE)
+
+
+def frame_action(msg: wire.Transitions, i: int) -> int | None:
+    """The action taken from frame i (None for the segment's last frame: its step is in the next segment)."""
+    return int(msg.actions[i]) if i < msg.n_steps else None
+
+
+def annotations(rig: str, msg: wire.Transitions, i: int, ts: Timestamp) -> ImageAnnotations:
+    box = face_box(msg, i)
+    ratio = centring_ratio(box)
+    inside = ratio is not None and ratio <= TAU
+    c = SIDE / 2
+    cross = 3.0
+    points = [PointsAnnotation(timestamp=ts, type=PointsAnnotationType.LineList, thickness=1.0, outline_color=WHITE,
+                               points=[Point2(x=c - cross, y=c), Point2(x=c + cross, y=c),
+                                       Point2(x=c, y=c - cross), Point2(x=c, y=c + cross)])]
+    if box is not None:
+        x, y, w, h = box
+        points.append(PointsAnnotation(
+            timestamp=ts, type=PointsAnnotationType.LineLoop, thickness=1.0, outline_color=GREEN if inside else RED,
+            points=[Point2(x=x, y=y), Point2(x=x + w, y=y), Point2(x=x + w, y=y + h), Point2(x=x, y=y + h)]))
+    circles = [CircleAnnotation(timestamp=ts, position=Point2(x=c, y=c), diameter=2 * TAU_RADIUS, thickness=1.0,
+                                outline_color=GREEN if inside else YELLOW, fill_color=NONE)]
+    action = frame_action(msg, i)
+    if action is None:  # an episode's last frame
+        text = "episode end: " + ("success" if msg.terminated[-1] and msg.rewards[-1] > 0 else
+                                  "out of range" if msg.terminated[-1] else "step limit")
+    else:
+        text = f"{action_label(rig, action)}  r {float(msg.rewards[i]):+.2f}"
+    texts = [TextAnnotation(timestamp=ts, position=Point2(x=1.0, y=SIDE - 2.0), text=text, font_size=6.0,
+                            text_color=WHITE, background_color=SHADE),
+             TextAnnotation(timestamp=ts, position=Point2(x=1.0, y=7.0), font_size=6.0, text_color=WHITE,
+                            background_color=SHADE, text=f"{msg.actor} ep {msg.episode} step {msg.first_step + i}")]
+    return ImageAnnotations(timestamp=ts, circles=circles, points=points, texts=texts)
+
+
+def jpeg(frame: np.ndarray, quality: int) -> bytes:
+    ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(frame), [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:
+        raise ValueError("JPEG encoding failed")
+    return buf.tobytes()
+
+
+def bridge_pose(pose: np.ndarray) -> dict:
+    """Pan/tilt of a ptz pose in radians, in EVI-D70 VISCA units (the bridge's default signs) and the paper's
+    soft limits, both ways."""
+    from facefind_common.visca import EVI_D70, PAPER_LIMITS
+
+    pan, tilt = float(pose[0]), float(pose[1])
+    (p0, p1), (t0, t1) = PAPER_LIMITS.units(EVI_D70)
+    # the bridge maps MDP pan q to VISCA units pan_sign * q with pan_sign -1 (services/ptz_bridge/bridge.py)
+    return {"pan_rad": pan, "tilt_rad": tilt, "pan_units": EVI_D70.rad_to_units(-pan),
+            "tilt_units": EVI_D70.rad_to_units(tilt),
+            "soft_limits": {"pan_rad": list(PAPER_LIMITS.pan_rad), "tilt_rad": list(PAPER_LIMITS.tilt_rad),
+                            "pan_units": sorted((-p0, -p1)), "tilt_units": [t0, t1]}}
+
+
+def step_record(rig: str, msg: wire.Transitions, i: int, q: np.ndarray | None, q_version: int | None) -> dict:
+    action = frame_action(msg, i)
+    box = face_box(msg, i)
+    ratio = centring_ratio(box)
+    out: dict = {
+        "source": msg.actor, "episode": msg.episode, "step": msg.first_step + i, "real": msg.real,
+        "action": None if action is None else action + 1,
+        "action_label": None if action is None else action_label(rig, action),
+        "reward": None if action is None else float(msg.rewards[i]),
+        "terminated": bool(msg.terminated[i]) if action is not None else None,
+        "truncated": bool(msg.truncated[i]) if action is not None else None,
+        "outcome": None, "weights_version": None if action is None else int(msg.weights_version[i]),
+        "face": box is not None, "ratio": ratio, "centred": ratio is not None and ratio <= TAU,
+        "q_values": None if q is None else [float(v) for v in q], "q_version": q_version,
+        "q_argmax": None if q is None else int(np.argmax(q)) + 1,
+    }
+    if action is not None and msg.terminated[i]:  # the MDP ends an episode on success (+1) or out of range (-1)
+        out["outcome"] = "success" if msg.rewards[i] > 0 else "out_of_range"
+    elif action is not None and msg.truncated[i]:
+        out["outcome"] = "truncated"  # the step limit
+    if msg.poses is not None:
+        out["pose"] = [float(v) for v in msg.poses[i]]
+        if msg.real and rig == "ptz" and msg.poses.shape[1] >= 2:
+            out["ptz"] = bridge_pose(msg.poses[i])
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------------
+# The service
+
+
+class QView:
+    """The learner's newest weights, loaded into a Q-network at most every `every_s` (the actor's Policy: it
+    follows a plain or a dueling head). One thread of torch, so the view never competes with the learner for
+    more than one core."""
+
+    def __init__(self, every_s: float):
+        import torch
+
+        from services.actor.actor import Policy
+
+        torch.set_num_threads(1)
+        self.every_s = every_s
+        self.policy = Policy()
+        self.pending: wire.Weights | None = None
+        self._last_load = -math.inf
+        self.loads = 0
+
+    @property
+    def version(self) -> int | None:
+        return None if self.policy.version == wire.NO_WEIGHTS else self.policy.version
+
+    def offer(self, weights: wire.Weights | None) -> None:
+        """Keeps `weights` for the next load if newer than what is pending, or else than what is loaded."""
+        if weights is None:
+            return
+        if self.pending is not None:
+            if bus.is_newer(weights, self.pending):
+                self.pending = weights
+        elif (self.policy.version == wire.NO_WEIGHTS or weights.run != self.policy.run
+              or weights.version > self.policy.version):
+            self.pending = weights
+
+    def maybe_load(self, now: float) -> None:
+        if self.pending is None or now - self._last_load < self.every_s:
+            return
+        weights, self.pending = self.pending, None
+        self._last_load = now
+        self.loads += self.policy.load(weights)
+
+    def q(self, frame: np.ndarray) -> np.ndarray | None:
+        if self.version is None:
+            return None
+        return self.policy.q_values(frame[None])[0]
+
+
+class LiveView:
+    """Subscribes, paces and serves; `run(stop)` until `stop` is set. Its channels live in a foxglove.Context
+    of its own, not the SDK's global one (several views can share a process)."""
+
+    def __init__(self, cfg: LiveViewConfig, session: zenoh.Session):
+        self.cfg = cfg
+        self.session = session
+        self.context = foxglove.Context()
+        self.counter = wire.DecodeCounter()
+        rig = cfg.rig
+        self.transitions = bus.Inbox(session, bus.transitions_key(rig), capacity=cfg.inbox,
+                                     expect=wire.Transitions, counter=self.counter)
+        self.scalars = [bus.Inbox(session, key, capacity=256, counter=self.counter)
+                        for key in (bus.stats_key(rig), bus.episodes_key(rig), bus.eval_key(rig))]
+        self._events: list[bus.MemberEvent] = []
+        self._events_lock = threading.Lock()
+        self.membership = bus.Membership(session, rig, on_change=self._on_member)
+        self.qview = QView(cfg.weights_every_s) if cfg.q_values else None
+        self._weights_sub = session.declare_subscriber(bus.weights_key(rig), zenoh.handlers.RingChannel(1)) \
+            if cfg.q_values else None
+        self.pacer = FramePacer(cfg.max_fps)
+        self._last_live = -math.inf
+        self.channels: dict[str, object] = {}
+        self.logged = 0  # messages handed to the SDK
+        self.skipped = 0  # frames not encoded: no client subscribed
+        self.progress = ProgressLine("liveview", cfg.progress_every_s)
+        self.server = self._start_server()
+        self._live_channel()  # advertised from the start: a client sees the view is up
+        if cfg.q_values:
+            threading.Thread(target=self._fetch_weights, name="liveview-weights", daemon=True).start()
+
+    def _start_server(self) -> foxglove.WebSocketServer:
+        """The WebSocket server on cfg.port, or on a free port when that one is taken (a second `facefind up`
+        on a shared machine): said in the log, never a crash loop of a service nobody needs for learning."""
+        cfg = self.cfg
+        start = lambda port: foxglove.start_server(  # noqa: E731
+            name=cfg.server_name, host=cfg.host, port=port, context=self.context, message_backlog_size=cfg.backlog)
+        try:
+            return start(cfg.port)
+        except RuntimeError as e:
+            if cfg.port == 0 or "in use" not in str(e):
+                raise
+            server = start(0)
+            print(f"liveview: port {cfg.port} is taken ({e}); serving on port {server.port} instead", flush=True)
+            return server
+
+    @property
+    def port(self) -> int:
+        return self.server.port
+
+    # -- Zenoh threads --------------------------------------------------------------------------------------
+    def _on_member(self, event: bus.MemberEvent) -> None:
+        with self._events_lock:
+            self._events.append(event)
+
+    def _fetch_weights(self) -> None:
+        with contextlib.suppress(zenoh.ZError):  # no learner yet: the subscription brings the next weights
+            self.qview.offer(bus.fetch_latest_weights(self.session, self.cfg.rig, timeout=5.0, counter=self.counter))
+
+    # -- channels ----------------------------------------------------------------------------------------------
+    def _channel(self, topic: str, make) -> object:
+        ch = self.channels.get(topic)
+        if ch is None:
+            ch = self.channels[topic] = make(topic)
+        return ch
+
+    def _json_channel(self, topic: str, name: str, schema: dict) -> foxglove.Channel:
+        data = json.dumps(schema, sort_keys=True, separators=(",", ":")).encode()
+        return self._channel(topic, lambda t: foxglove.Channel(
+            t, schema=foxglove.Schema(name=name, encoding="jsonschema", data=data), message_encoding="json",
+            context=self.context))
+
+    def _live_channel(self) -> foxglove.Channel:
+        return self._json_channel(live_topic(self.cfg.rig), LIVE_SCHEMA_NAME, LIVE_SCHEMA)
+
+    # -- main thread -------------------------------------------------------------------------------------------
+    def poll(self, now: float | None = None) -> None:
+        """One round: weights, scalars, membership, new segments, due frames."""
+        now = time.monotonic() if now is None else now
+        if self._weights_sub is not None:
+            sample = self._weights_sub.try_recv()
+            if sample is not None:
+                self.qview.offer(self.counter.decode(sample.payload.to_bytes(), expect=wire.Weights))
+        for inbox in self.scalars:
+            while (item := inbox.get_raw(0)) is not None:
+                self._scalars(*item)
+        self._membership(now)
+        for msg in self.transitions.drain():
+            self.pacer.offer(msg)
+        for source, msg, i in self.pacer.due(now):
+            self._frame(source, msg, i)
+
+    def _scalars(self, key: str, payload: bytes) -> None:
+        channel = self._json_channel(plot_topic(key), STATS_SCHEMA_NAME, STATS_SCHEMA)
+        if not channel.has_sinks():
+            return
+        msg = self.counter.decode(payload)
+        values = None if msg is None else plot_values(msg)
+        if values is not None:
+            channel.log(stats_json(values), log_time=time.time_ns())
+            self.logged += 1
+
+    def _membership(self, now: float) -> None:
+        """Join/leave events as the recorder writes them; who is alive at each change and every second (a
+        client that connects later sees it at once)."""
+        with self._events_lock:
+            events, self._events = self._events, []
+        rig = self.cfg.rig
+        channel = self._json_channel(membership_topic(rig), EVENT_SCHEMA_NAME, EVENT_SCHEMA)
+        for e in events:
+            channel.log(json.dumps({"event": "join" if e.joined else "leave", "component": e.component,
+                                    "rig": rig, "key": bus.alive_key(rig, e.component)}).encode(),
+                        log_time=int(e.time * 1e9))
+            self.logged += 1
+        if events or now - self._last_live >= 1.0:
+            self._last_live = now
+            live = sorted(self.membership.live)
+            self._live_channel().log(json.dumps({"live": live, "count": len(live)}).encode(),
+                                     log_time=time.time_ns())
+            self.logged += 1
+
+    def _frame(self, source: str, msg: wire.Transitions, i: int) -> None:
+        rig = self.cfg.rig
+        image = self._channel(image_topic(rig, source), lambda t: CompressedImageChannel(t, context=self.context))
+        notes = self._channel(annotations_topic(rig, source),
+                              lambda t: ImageAnnotationsChannel(t, context=self.context))
+        step = self._json_channel(step_topic(rig, source), STEP_SCHEMA_NAME, STEP_SCHEMA)
+        if not (image.has_sinks() or notes.has_sinks() or step.has_sinks()):
+            self.skipped += 1
+            return
+        now_ns = time.time_ns()
+        ts = Timestamp(sec=now_ns // 1_000_000_000, nsec=now_ns % 1_000_000_000)
+        frame = np.asarray(msg.frames[i])
+        frame_id = f"{source}/episode-{msg.episode}/step-{msg.first_step + i}"
+        if image.has_sinks():
+            image.log(CompressedImage(timestamp=ts, frame_id=frame_id, data=jpeg(frame, self.cfg.jpeg_quality),
+                                      format="jpeg"), log_time=now_ns)
+            self.logged += 1
+        if notes.has_sinks():
+            notes.log(annotations(rig, msg, i, ts), log_time=now_ns)
+            self.logged += 1
+        if step.has_sinks():
+            q, version = None, None
+            if self.qview is not None:
+                self.qview.maybe_load(time.monotonic())
+                q, version = self.qview.q(frame), self.qview.version
+            step.log(json.dumps(step_record(rig, msg, i, q, version)).encode(), log_time=now_ns)
+            self.logged += 1
+
+    def figures(self) -> dict:
+        return {"channels": len(self.channels), "shown": self.pacer.shown_frames,
+                "dropped_frames": self.pacer.dropped_frames, "logged": self.logged, "skipped": self.skipped,
+                "q_version": self.qview.version if self.qview else "-", **self.counter.snapshot()}
+
+    def run(self, stop: threading.Event, tick_s: float = 0.02) -> None:
+        while not stop.wait(tick_s):
+            self.poll()
+            if self.progress.due():
+                f = self.figures()
+                self.progress.emit(frames=f["shown"], dropped=f["dropped_frames"], logged=f["logged"],
+                                   q_version=f["q_version"], accepted=f["wire/accepted"])
+
+    def close(self) -> None:
+        self.server.stop()
+        self.transitions.close()
+        for inbox in self.scalars:
+            inbox.close()
+        self.membership.close()
+        if self._weights_sub is not None:
+            self._weights_sub.undeclare()
+
+
+def parse_args(argv: list[str] | None = None) -> LiveViewConfig:
+    from facefind_common.ops import cliargs
+    from facefind_common.ops.progress import add_progress_flag
+
+    d = LiveViewConfig()
+    p = cliargs.ArgumentParser(prog="python -m services.liveview", description=__doc__.splitlines()[0])
+    p.add_argument("--rig", choices=wire.RIGS, default=d.rig)
+    p.add_argument("--connect", action="append", type=cliargs.endpoint, default=None,
+                   help="Zenoh router endpoint (default tcp/127.0.0.1:7447)")
+    p.add_argument("--host", default=d.host, help=f"WebSocket address to listen on (default {d.host})")
+    p.add_argument("--port", type=cliargs.int_at_least(0, 65535), default=d.port,
+                   help=f"WebSocket port (default {d.port}; 0: any free one)")
+    p.add_argument("--max-fps", type=cliargs.number_in(0.0, 60.0, open_low=True), default=d.max_fps,
+                   help=f"frames per second per camera, at most (default {d.max_fps:g})")
+    p.add_argument("--no-q-values", action="store_true", help="do not run the network on the frames shown")
+    add_progress_flag(p)
+    a = p.parse_args(argv)
+    return LiveViewConfig(rig=a.rig, connect=tuple(a.connect or d.connect), host=a.host, port=a.port,
+                          max_fps=a.max_fps, q_values=not a.no_q_values, progress_every_s=a.progress_every)
+
+
+def main(argv: list[str] | None = None) -> int:
+    import signal
+    import sys
+
+    cfg = parse_args(argv)
+    stop = threading.Event()
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop.set())
+    try:
+        session = bus.open_session("client", connect=cfg.connect, role="operator")
+    except zenoh.ZError as e:
+        print(f"liveview: cannot open a Zenoh session ({list(cfg.connect)}): {e}", file=sys.stderr)
+        return 1
+    with session:
+        view = LiveView(cfg, session)
+        print(f"liveview: rig {cfg.rig} from {list(cfg.connect)} on ws://{cfg.host}:{view.port} "
+              f"(Foxglove or Lichtblick: Open connection)", flush=True)
+        try:
+            view.run(stop)
+        finally:
+            view.close()
+    return 0
