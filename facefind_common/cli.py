@@ -226,6 +226,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--set", action="append", type=cliargs.dqn_override, metavar="KEY=VALUE",
                    help="override a DQNConfig field")
     t.add_argument("--run-dir", type=cliargs.out_dir, default=None)
+    t.add_argument("--device", default="cpu", help="torch device: cpu (default), cuda, cuda:N, mps")
     t.add_argument("--resume", type=cliargs.train_run, default=None, metavar="RUN_DIR",
                    help="continue a run from its checkpoint")
     t.set_defaults(func=lambda a: __import__("facefind_common.train", fromlist=["run"]).run(a))

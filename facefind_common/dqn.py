@@ -68,10 +68,10 @@ class DQNConfig:
     # --- speed (may change on resume: the same maths, other arithmetic or memory layout) ---
     # [ours, off] forward and loss under torch.autocast(bfloat16); weights, gradients and Adam stay fp32
     # (master weights), Q-values and the TD target are cast back to fp32 before the loss. Acting and
-    # evaluation stay fp32. bench/learner.py, AMX CPU, batch 32: 1.38x the fp32 updates per CPU second.
+    # evaluation stay fp32. bench/learner.py, AMX CPU, batch 32: 1.44x the fp32 updates per CPU second.
     # Off until docs/performance.md's seeds show it learns as fast per update on both rigs.
     bf16: bool = False
-    channels_last: bool = True  # [ours] NHWC weights: 1.06x updates per CPU second at fp32 (bench/learner.py)
+    channels_last: bool = True  # [ours] NHWC weights: 1.08x updates per CPU second at fp32 (bench/learner.py)
     # [ours, off] torch.compile (inductor) of forward + loss; needs a C compiler. Does not pay here: 1.04x at
     # fp32, 0.97x under bf16, after a 110-150 s compile at the first update (bench/learner.py --compile).
     compile: bool = False

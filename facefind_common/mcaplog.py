@@ -12,7 +12,9 @@ overwritten), and with `max_total_bytes` it deletes the prefix's oldest finished
 A payload that is not a msgpack map whose "t" names one of the given schemas is still recorded, on a channel
 of schema "bytes" and message encoding "application/octet-stream" (channels are per (topic, schema), so such a
 topic may have two). Camera frames, stats and events can be mirrored as JSON for Foxglove (write_image,
-write_stats, write_event); the recorder's weights headers are JSON too (WEIGHTS_HEADER_SCHEMA).
+write_stats, write_event); the recorder's weights headers are JSON too (WEIGHTS_HEADER_SCHEMA). Typed Foxglove
+messages (the recorder's image and annotation mirrors) go in as protobuf (write_protobuf: schema encoding
+"protobuf", schema data the serialized FileDescriptorSet, message encoding "protobuf").
 
 Readers (`summarize`, `iter_messages`, `recover`) walk the file front to back with mcap's StreamReader and
 stop cleanly at the first incomplete record, so they work on files whose writer was killed.
@@ -140,7 +142,13 @@ WEIGHTS_HEADER_SCHEMA: dict[str, Any] = {
                  "tensors_recorded"],
 }
 
+# One step of an actor or the bridge, beside its image mirror (facefind_common/tools/foxglove_mirror.step_record).
+STEP_SCHEMA_NAME = "facefind.LiveStep"
+STEP_SCHEMA: dict[str, Any] = {"title": STEP_SCHEMA_NAME, "type": "object",
+                               "description": "one step of an actor or the bridge"}
+
 _BUILTIN_JSON_SCHEMAS = {
+    STEP_SCHEMA_NAME: _json_schema(STEP_SCHEMA),
     FOXGLOVE_COMPRESSED_IMAGE: _json_schema(FOXGLOVE_COMPRESSED_IMAGE_SCHEMA),
     WEIGHTS_HEADER_SCHEMA_NAME: _json_schema(WEIGHTS_HEADER_SCHEMA),
     STATS_SCHEMA_NAME: _json_schema(STATS_SCHEMA),
@@ -259,6 +267,7 @@ class _Item(NamedTuple):
     publish_ns: int | None  # None: take "ts" from the payload (wire messages)
     schema_name: str | None  # None: a wire message, type peeked from the payload
     encoding: str
+    schema_data: bytes | None = None  # a protobuf schema's FileDescriptorSet (None: a built-in JSON schema)
 
 
 _STOP = object()
@@ -326,6 +335,24 @@ class McapLogWriter:
         recv_ns = time.time_ns() if recv_ns is None else recv_ns
         publish_ns = recv_ns if publish_ns is None else publish_ns
         return self._put(_Item(topic, bytes(data), recv_ns, publish_ns, schema_name, "json"))
+
+    def write_protobuf(
+        self,
+        topic: str,
+        data: bytes,
+        schema_name: str,
+        schema_data: bytes,
+        publish_ns: int | None = None,
+        recv_ns: int | None = None,
+    ) -> bool:
+        """Record a protobuf message (`data`, already serialized) of type `schema_name`, whose serialized
+        FileDescriptorSet is `schema_data` (for a Foxglove type: facefind_common.tools.foxglove_mirror
+        .protobuf_schema). A topic's schema is registered once per file (the first one given wins)."""
+        if not schema_name or not schema_data:
+            raise ValueError("write_protobuf needs a schema name and its FileDescriptorSet bytes")
+        recv_ns = time.time_ns() if recv_ns is None else recv_ns
+        publish_ns = recv_ns if publish_ns is None else publish_ns
+        return self._put(_Item(topic, bytes(data), recv_ns, publish_ns, schema_name, "protobuf", bytes(schema_data)))
 
     def write_event(self, topic: str, event: Mapping[str, Any], recv_ns: int | None = None) -> bool:
         """Record an event (e.g. liveliness put/delete) as JSON. A non-JSON-serialisable event raises TypeError."""
@@ -499,6 +526,9 @@ class McapLogWriter:
                 self._unknown += 1
                 channel = f.channel(item.topic, GENERIC_SCHEMA_NAME, GENERIC_SCHEMA, GENERIC_ENCODING)
             publish_ns = item.log_ns if ts is None else ts
+        elif item.schema_data is not None:
+            channel = f.channel(item.topic, item.schema_name, item.schema_data, item.encoding, "protobuf")
+            publish_ns = item.publish_ns if item.publish_ns is not None else item.log_ns
         else:
             channel = f.channel(item.topic, item.schema_name, _BUILTIN_JSON_SCHEMAS[item.schema_name], item.encoding)
             publish_ns = item.publish_ns if item.publish_ns is not None else item.log_ns
@@ -618,19 +648,20 @@ class _OpenFile:
         self.opened_monotonic = time.monotonic()
         self.drops_before = drops_before
         self.last_drops: dict[str, int] | None = None
-        self.schema_ids: dict[str, int] = {}
+        self.schema_ids: dict[tuple[str, str], int] = {}  # (name, schema encoding): JSON and protobuf may share a name
         self.channel_ids: dict[tuple[str, str, str], int] = {}
         self.sequences: dict[int, int] = defaultdict(int)
         self.dirty = False
 
-    def channel(self, topic: str, schema_name: str, schema_data: bytes, encoding: str) -> int:
+    def channel(self, topic: str, schema_name: str, schema_data: bytes, encoding: str,
+                schema_encoding: str = "jsonschema") -> int:
         key = (topic, schema_name, encoding)
         channel_id = self.channel_ids.get(key)
         if channel_id is None:
-            schema_id = self.schema_ids.get(schema_name)
+            schema_id = self.schema_ids.get((schema_name, schema_encoding))
             if schema_id is None:
-                schema_id = self.writer.register_schema(schema_name, "jsonschema", schema_data)
-                self.schema_ids[schema_name] = schema_id
+                schema_id = self.writer.register_schema(schema_name, schema_encoding, schema_data)
+                self.schema_ids[(schema_name, schema_encoding)] = schema_id
             channel_id = self.writer.register_channel(topic, encoding, schema_id)
             self.channel_ids[key] = channel_id
         return channel_id

@@ -18,6 +18,7 @@ import sys
 import time
 
 from .. import bus, wire
+from . import cliargs
 
 
 def _fmt_num(value: object, spec: str) -> str:
@@ -109,14 +110,16 @@ def _no_nan(value):
 
 def add_status_parser(sub) -> None:
     s = sub.add_parser("status", help="the live status table of a running system (up or Compose)")
-    s.add_argument("--connect", default="tcp/127.0.0.1:7447", help="the router (default tcp/127.0.0.1:7447)")
+    s.add_argument("--connect", type=cliargs.endpoint, default="tcp/127.0.0.1:7447",
+                   help="the router (default tcp/127.0.0.1:7447)")
     s.add_argument("--rig", choices=["arm", "ptz"], default="ptz")
     s.add_argument("--once", action="store_true",
                    help="print one table once the learner's stats arrived (or after --wait), then exit")
     s.add_argument("--json", action="store_true", help="JSON instead of the table")
-    s.add_argument("--wait", type=float, default=5.0, metavar="SECONDS",
+    s.add_argument("--wait", type=cliargs.positive_seconds, default=5.0, metavar="SECONDS",
                    help="--once: how long to wait for the learner's stats (default 5)")
-    s.add_argument("--every", type=float, default=2.0, metavar="SECONDS", help="refresh interval (default 2)")
+    s.add_argument("--every", type=cliargs.positive_seconds, default=2.0, metavar="SECONDS",
+                   help="refresh interval (default 2)")
     s.set_defaults(func=run_status)
 
 

@@ -16,8 +16,9 @@ Topics, per source <src> (an actor's or the bridge's id):
   truncated, weights_version acted with, the 8 Q-values of the view's own network and its version, the
   centring ratio; poses, and for the bridge (real=True) pan/tilt in radians and EVI-D70 VISCA units and the
   soft limits.
-The recorder writes `<key>/image` with the same schema name and `<key>/plot` with the same JSON, so one layout
-(docs/foxglove-layout.json) opens a recording too; `facefind replay FILE` feeds this view from a recording.
+The frame's messages come from facefind_common/tools/foxglove_mirror.py, which the recorder uses too: it writes
+the same image, annotations and step topics with the same protobuf schemas (and `<key>/plot` with the same
+JSON), so one layout (docs/foxglove-layout.json) opens a recording too; `facefind replay FILE` feeds this view.
 
 Never slowing learning: the Zenoh callbacks only copy into bounded queues (full: the sample is dropped and
 counted); frames are paced per source (a newer segment replaces one not yet shown: dropped, never queued);
@@ -35,38 +36,28 @@ import threading
 import time
 from dataclasses import dataclass, field
 
-import cv2
 import foxglove
 import numpy as np
 import zenoh
 from foxglove.channels import CompressedImageChannel, ImageAnnotationsChannel
-from foxglove.messages import (
-    CircleAnnotation,
-    Color,
-    CompressedImage,
-    ImageAnnotations,
-    Point2,
-    PointsAnnotation,
-    PointsAnnotationType,
-    TextAnnotation,
-    Timestamp,
-)
 
 from facefind_common import bus, wire
 from facefind_common.mcaplog import EVENT_SCHEMA, EVENT_SCHEMA_NAME, STATS_SCHEMA, STATS_SCHEMA_NAME, stats_json
-from facefind_common.mdp import ACTIONS, STATE_SIZE, TAU
 from facefind_common.ops.progress import DEFAULT_EVERY_S, ProgressLine
+from facefind_common.tools.foxglove_mirror import (  # the frame's messages, shared with the recorder's mirrors
+    JPEG_QUALITY,
+    STEP_SCHEMA,
+    STEP_SCHEMA_NAME,
+    annotations,
+    annotations_topic,
+    centring_ratio,  # noqa: F401 - re-exported (tests/test_liveview.py)
+    compressed_image,
+    image_topic,
+    step_record,
+    step_topic,
+    timestamp,
+)
 from services.recorder.recorder import plot_values  # the recorder's mirror: the same JSON live and recorded
-
-SIDE = STATE_SIZE  # the state is SIDE x SIDE pixels
-TAU_RADIUS = TAU * (SIDE + SIDE)  # D / (H + W) <= tau: a circle of tau * (H + W) pixels around the centre
-
-GREEN = Color(r=0.1, g=0.9, b=0.2, a=1.0)
-RED = Color(r=0.95, g=0.2, b=0.2, a=1.0)
-YELLOW = Color(r=1.0, g=0.85, b=0.1, a=1.0)
-WHITE = Color(r=1.0, g=1.0, b=1.0, a=1.0)
-SHADE = Color(r=0.0, g=0.0, b=0.0, a=0.6)
-NONE = Color(r=0.0, g=0.0, b=0.0, a=0.0)
 
 
 @dataclass(frozen=True)
@@ -79,7 +70,7 @@ class LiveViewConfig:
     weights_every_s: float = 2.0  # reload the Q-network from the newest weights at most this often
     q_values: bool = True  # run the network on the frames shown (only while a client subscribes to step)
     backlog: int = 64  # messages the SDK buffers per client; past that it drops the oldest
-    jpeg_quality: int = 80  # the recorder's mirror quality
+    jpeg_quality: int = JPEG_QUALITY  # the recorder's mirror quality
     inbox: int = 16  # transitions segments waiting for the main loop; past that dropped (counted)
     progress_every_s: float = DEFAULT_EVERY_S
     server_name: str = "facefind live view"
@@ -87,18 +78,6 @@ class LiveViewConfig:
 
 # ---------------------------------------------------------------------------------------------------------
 # Topics: the recorder's mirror names (<key>/image, <key>/plot, <rig>/membership) plus the view's own
-
-
-def image_topic(rig: str, source: str) -> str:
-    return f"{bus.transitions_key(rig, source)}/image"
-
-
-def annotations_topic(rig: str, source: str) -> str:
-    return f"{bus.transitions_key(rig, source)}/annotations"
-
-
-def step_topic(rig: str, source: str) -> str:
-    return f"{bus.transitions_key(rig, source)}/step"
 
 
 def plot_topic(key: str) -> str:
@@ -113,8 +92,6 @@ def live_topic(rig: str) -> str:
     return f"{membership_topic(rig)}/live"
 
 
-STEP_SCHEMA_NAME = "facefind.LiveStep"
-STEP_SCHEMA = {"title": STEP_SCHEMA_NAME, "type": "object", "description": "one step of an actor or the bridge"}
 LIVE_SCHEMA_NAME = "facefind.Membership"
 LIVE_SCHEMA = {"title": LIVE_SCHEMA_NAME, "type": "object",
                "properties": {"live": {"type": "array", "items": {"type": "string"}}, "count": {"type": "integer"}}}
@@ -165,117 +142,6 @@ class FramePacer:
                 p.last_emit = now
                 self.shown_frames += 1
         return out
-
-
-# ---------------------------------------------------------------------------------------------------------
-# What one frame shows
-
-
-def action_label(rig: str, action: int) -> str:
-    """Table 1's row (1-based) and what it does, for the wire's 0-based action index."""
-    table = ACTIONS.get(rig, ())
-    return f"a{action + 1}: {table[action].label}" if 0 <= action < len(table) else f"a{action + 1}"
-
-
-def face_box(msg: wire.Transitions, i: int) -> tuple[float, float, float, float] | None:
-    """The face box of frame i in state pixels (x, y, w, h), or None (none detected or none sent)."""
-    if msg.faces is None:
-        return None
-    box = msg.faces[i]
-    if np.isnan(box).any():
-        return None
-    x, y, w, h = (float(v) * SIDE for v in box)
-    return x, y, w, h
-
-
-def centring_ratio(box: tuple[float, float, float, float] | None) -> float | None:
-    """D / (H + W) of the 84x84 state: the MDP's criterion when the full frame is square."""
-    if box is None:
-        return None
-    x, y, w, h = box
-    return math.hypot(x + w / 2 - SIDE / 2, y + h / 2 - SIDE / 2) / (SIDE + SIDE)
-
-
-def frame_action(msg: wire.Transitions, i: int) -> int | None:
-    """The action taken from frame i (None for the segment's last frame: its step is in the next segment)."""
-    return int(msg.actions[i]) if i < msg.n_steps else None
-
-
-def annotations(rig: str, msg: wire.Transitions, i: int, ts: Timestamp) -> ImageAnnotations:
-    box = face_box(msg, i)
-    ratio = centring_ratio(box)
-    inside = ratio is not None and ratio <= TAU
-    c = SIDE / 2
-    cross = 3.0
-    points = [PointsAnnotation(timestamp=ts, type=PointsAnnotationType.LineList, thickness=1.0, outline_color=WHITE,
-                               points=[Point2(x=c - cross, y=c), Point2(x=c + cross, y=c),
-                                       Point2(x=c, y=c - cross), Point2(x=c, y=c + cross)])]
-    if box is not None:
-        x, y, w, h = box
-        points.append(PointsAnnotation(
-            timestamp=ts, type=PointsAnnotationType.LineLoop, thickness=1.0, outline_color=GREEN if inside else RED,
-            points=[Point2(x=x, y=y), Point2(x=x + w, y=y), Point2(x=x + w, y=y + h), Point2(x=x, y=y + h)]))
-    circles = [CircleAnnotation(timestamp=ts, position=Point2(x=c, y=c), diameter=2 * TAU_RADIUS, thickness=1.0,
-                                outline_color=GREEN if inside else YELLOW, fill_color=NONE)]
-    action = frame_action(msg, i)
-    if action is None:  # an episode's last frame
-        text = "episode end: " + ("success" if msg.terminated[-1] and msg.rewards[-1] > 0 else
-                                  "out of range" if msg.terminated[-1] else "step limit")
-    else:
-        text = f"{action_label(rig, action)}  r {float(msg.rewards[i]):+.2f}"
-    texts = [TextAnnotation(timestamp=ts, position=Point2(x=1.0, y=SIDE - 2.0), text=text, font_size=6.0,
-                            text_color=WHITE, background_color=SHADE),
-             TextAnnotation(timestamp=ts, position=Point2(x=1.0, y=7.0), font_size=6.0, text_color=WHITE,
-                            background_color=SHADE, text=f"{msg.actor} ep {msg.episode} step {msg.first_step + i}")]
-    return ImageAnnotations(timestamp=ts, circles=circles, points=points, texts=texts)
-
-
-def jpeg(frame: np.ndarray, quality: int) -> bytes:
-    ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(frame), [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
-    if not ok:
-        raise ValueError("JPEG encoding failed")
-    return buf.tobytes()
-
-
-def bridge_pose(pose: np.ndarray) -> dict:
-    """Pan/tilt of a ptz pose in radians, in EVI-D70 VISCA units (the bridge's default signs) and the paper's
-    soft limits, both ways."""
-    from facefind_common.visca import EVI_D70, PAPER_LIMITS
-
-    pan, tilt = float(pose[0]), float(pose[1])
-    (p0, p1), (t0, t1) = PAPER_LIMITS.units(EVI_D70)
-    # the bridge maps MDP pan q to VISCA units pan_sign * q with pan_sign -1 (services/ptz_bridge/bridge.py)
-    return {"pan_rad": pan, "tilt_rad": tilt, "pan_units": EVI_D70.rad_to_units(-pan),
-            "tilt_units": EVI_D70.rad_to_units(tilt),
-            "soft_limits": {"pan_rad": list(PAPER_LIMITS.pan_rad), "tilt_rad": list(PAPER_LIMITS.tilt_rad),
-                            "pan_units": sorted((-p0, -p1)), "tilt_units": [t0, t1]}}
-
-
-def step_record(rig: str, msg: wire.Transitions, i: int, q: np.ndarray | None, q_version: int | None) -> dict:
-    action = frame_action(msg, i)
-    box = face_box(msg, i)
-    ratio = centring_ratio(box)
-    out: dict = {
-        "source": msg.actor, "episode": msg.episode, "step": msg.first_step + i, "real": msg.real,
-        "action": None if action is None else action + 1,
-        "action_label": None if action is None else action_label(rig, action),
-        "reward": None if action is None else float(msg.rewards[i]),
-        "terminated": bool(msg.terminated[i]) if action is not None else None,
-        "truncated": bool(msg.truncated[i]) if action is not None else None,
-        "outcome": None, "weights_version": None if action is None else int(msg.weights_version[i]),
-        "face": box is not None, "ratio": ratio, "centred": ratio is not None and ratio <= TAU,
-        "q_values": None if q is None else [float(v) for v in q], "q_version": q_version,
-        "q_argmax": None if q is None else int(np.argmax(q)) + 1,
-    }
-    if action is not None and msg.terminated[i]:  # the MDP ends an episode on success (+1) or out of range (-1)
-        out["outcome"] = "success" if msg.rewards[i] > 0 else "out_of_range"
-    elif action is not None and msg.truncated[i]:
-        out["outcome"] = "truncated"  # the step limit
-    if msg.poses is not None:
-        out["pose"] = [float(v) for v in msg.poses[i]]
-        if msg.real and rig == "ptz" and msg.poses.shape[1] >= 2:
-            out["ptz"] = bridge_pose(msg.poses[i])
-    return out
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -458,12 +324,10 @@ class LiveView:
             self.skipped += 1
             return
         now_ns = time.time_ns()
-        ts = Timestamp(sec=now_ns // 1_000_000_000, nsec=now_ns % 1_000_000_000)
+        ts = timestamp(now_ns)
         frame = np.asarray(msg.frames[i])
-        frame_id = f"{source}/episode-{msg.episode}/step-{msg.first_step + i}"
         if image.has_sinks():
-            image.log(CompressedImage(timestamp=ts, frame_id=frame_id, data=jpeg(frame, self.cfg.jpeg_quality),
-                                      format="jpeg"), log_time=now_ns)
+            image.log(compressed_image(msg, i, ts, self.cfg.jpeg_quality), log_time=now_ns)
             self.logged += 1
         if notes.has_sinks():
             notes.log(annotations(rig, msg, i, ts), log_time=now_ns)

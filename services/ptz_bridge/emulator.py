@@ -1064,7 +1064,9 @@ def _port(text: str) -> int | None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    from facefind_common.ops.cliargs import ArgumentParser  # one line on a bad flag, no usage block
+
+    p = ArgumentParser(
         prog="python -m services.ptz_bridge.emulator",
         description="Emulated Sony EVI-D70 PTZ camera: VISCA over serial-over-TCP (pyserial socket://), "
                     "raw TCP and UDP (VISCA over IP), and an MJPEG video stream. Ports: 0 = any free port, "

@@ -1,0 +1,1 @@
+"""Tools: viewers and the like (the Foxglove mirror shared by the live view and the recorder)."""
