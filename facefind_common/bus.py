@@ -355,6 +355,10 @@ class WeightsPublisher:
         self._publisher = declare_publisher(session, weights_key(rig))
         self._latest = LatestQueryable(session, weights_latest_key(rig))
 
+    def wait_for_subscribers(self, timeout: float) -> bool:
+        """True once a subscriber of the weights is known (a put before that reaches nobody)."""
+        return wait_for_subscribers(self._publisher, timeout)
+
     def publish(self, weights: Weights) -> int:
         payload = weights.encode()
         self._latest.set(payload)

@@ -113,9 +113,17 @@ def test_a_rogue_with_actor_credentials_cannot_steer_anything(router):
         find_queries = bridge.declare_queryable("facefind/ptz/bridge/find", zenoh.handlers.Callback(
             lambda q: q.reply("facefind/ptz/bridge/find", b"found"), indirect=False))
         publisher = bus.WeightsPublisher(learner, "ptz")
-        publisher.publish(tiny_weights(1, "legit.0"))
-        wait_until(lambda: actor_weights.poll() is not None, 10, "the actor's first weights")
-        wait_until(lambda: bridge_weights.poll() is not None, 10, "the bridge's first weights")
+        # Weights are DROP, latest-only: a put before the router knows a subscriber reaches nobody, so the
+        # learner puts version 1 again until both receivers hold it (bounded).
+        pending = {"actor": actor_weights, "bridge": bridge_weights}
+
+        def first_weights_arrived() -> bool:
+            publisher.publish(tiny_weights(1, "legit.0"))
+            for name, sub in list(pending.items()):
+                if sub.poll() is not None or sub.current is not None:
+                    del pending[name]
+            return not pending
+        wait_until(first_weights_arrived, 10, "the actor's and the bridge's first weights")
 
         def sentinel(priority: zenoh.Priority, n: int) -> None:
             """The rogue's own stats (allowed) on the same links and priority: once the actor and the bridge
@@ -249,6 +257,8 @@ def test_mutual_tls_connects_with_a_certificate_and_refuses_a_client_without(tmp
                 client(endpoint, None, extra=auth.client_settings("actor", actor_host)) as actor, \
                 bus.WeightsSubscriber(actor, "ptz") as weights:
             publisher = bus.WeightsPublisher(learner, "ptz")
+            # A put leaves the learner only once it knows the actor's subscriber (declarations cross the router).
+            assert publisher.wait_for_subscribers(10), "the learner never saw the actor's subscriber"
             publisher.publish(tiny_weights(3, "tls.0"))
             wait_until(lambda: weights.poll() is not None, 10, "weights over mutual TLS")
             assert weights.current.run == "tls.0"

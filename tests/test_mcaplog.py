@@ -428,6 +428,43 @@ def test_mirror_event_and_stats_channels_in_file(tmp_path):
     assert by_topic["facefind/sim/camera/a0/foxglove"].publish_time == 42
 
 
+def test_protobuf_messages_keep_their_schema_beside_a_json_one_of_the_same_name(tmp_path):
+    """write_protobuf: schema encoding "protobuf" with the FileDescriptorSet as given, message encoding
+    "protobuf", bytes as given; a JSON schema of the same name (the older image mirror) stays a separate record,
+    and recover() keeps both."""
+    from foxglove.messages import CompressedImage, Timestamp
+
+    from facefind_common.tools.foxglove_mirror import protobuf_schema
+
+    name, descriptor = protobuf_schema(CompressedImage)
+    assert name == mcaplog.FOXGLOVE_COMPRESSED_IMAGE and descriptor == CompressedImage.get_schema().data
+    data = [CompressedImage(timestamp=Timestamp(sec=1, nsec=i), frame_id="a0", data=bytes([i]) * 9, format="jpeg")
+            .encode() for i in range(3)]
+    with McapLogWriter(tmp_path / "pb", SCHEMAS) as w:
+        for i, d in enumerate(data):
+            assert w.write_protobuf("facefind/sim/transitions/a0/image", d, name, descriptor, publish_ns=i,
+                                    recv_ns=100 + i)
+        assert w.write_image("facefind/sim/camera/a0/foxglove", np.zeros((8, 8), np.uint8), ts_ns=5, frame_id="a0")
+        with pytest.raises(ValueError, match="FileDescriptorSet"):
+            w.write_protobuf("x", b"", name, b"")
+    fixed = tmp_path / "fixed.mcap"
+    assert mcaplog.recover(w.paths[0], fixed) == 5  # and the drops record
+    for path in (w.paths[0], fixed):
+        with open(path, "rb") as f:
+            summary = make_reader(f).get_summary()
+        schemas = sorted((s.name, s.encoding) for s in summary.schemas.values() if s.name == name)
+        assert schemas == [(name, "jsonschema"), (name, "protobuf")]
+        channels = {c.topic: (summary.schemas[c.schema_id].encoding, c.message_encoding)
+                    for c in summary.channels.values()}
+        assert channels["facefind/sim/transitions/a0/image"] == ("protobuf", "protobuf")
+        assert channels["facefind/sim/camera/a0/foxglove"] == ("jsonschema", "json")
+        pb = [s for s in summary.schemas.values() if s.encoding == "protobuf"]
+        assert pb[0].data == descriptor
+        got = list(mcaplog.iter_messages(path, topics="facefind/sim/transitions/a0/image"))
+        assert [(m.data, m.publish_time, m.log_time, m.message_encoding) for m in got] == [
+            (d, i, 100 + i, "protobuf") for i, d in enumerate(data)]
+
+
 def test_mirrors_switched_off(tmp_path):
     with McapLogWriter(tmp_path / "off", SCHEMAS, McapLogConfig(foxglove_mirrors=False)) as w:
         assert not w.write_image("cam", np.zeros((8, 8), np.uint8), 0, "cam")

@@ -14,8 +14,9 @@ import msgpack
 import numpy as np
 import pytest
 
-from facefind_common import mcaplog
+from facefind_common import mcaplog, wire
 from facefind_common.mcaplog import McapLogConfig, McapLogWriter
+from facefind_common.tools import foxglove_mirror
 
 NODE_DIR = Path(__file__).resolve().parent / "node"
 NODE = shutil.which("node")
@@ -38,7 +39,8 @@ def node_counts(path: Path, stream: bool = False) -> dict:
 
 @pytest.fixture
 def recorded(tmp_path) -> Path:
-    """A finished, multi-chunk file: msgpack channels, garbage, Foxglove image/stats/event mirrors, drops."""
+    """A finished, multi-chunk file: msgpack channels, garbage, Foxglove image/stats/event mirrors (JSON and
+    protobuf), drops."""
     schemas = {"transition": {"type": "object"}, "stats": {"type": "object"}}
     rng = np.random.default_rng(3)
     with McapLogWriter(tmp_path / "rec", schemas, McapLogConfig(chunk_size=20_000)) as w:
@@ -62,6 +64,17 @@ def recorded(tmp_path) -> Path:
         assert w.write_image("facefind/sim/transitions/a0/image", rng.integers(0, 255, (84, 84), np.uint8),
                              ts_ns=1, frame_id="a0", fmt="jpeg")  # the recorder's mirrors
         assert w.write_event("facefind/sim/liveliness", {"kind": "put", "key": "facefind/sim/actor/a0"})
+        # the recorder's typed mirrors (the live view's topics): protobuf CompressedImage and ImageAnnotations
+        msg = wire.Transitions(
+            rig="ptz", actor="a1", episode=2, frames=rng.integers(0, 255, (2, 84, 84), np.uint8),
+            actions=np.array([5], np.uint8), rewards=np.array([-0.05], np.float32), terminated=np.zeros(1, bool),
+            truncated=np.zeros(1, bool), weights_version=np.zeros(1, np.int64),
+            faces=np.array([[0.3, 0.3, 0.2, 0.2]] * 2, np.float32))
+        ts = foxglove_mirror.timestamp(7_000_000_123)
+        for topic, message in ((foxglove_mirror.image_topic("ptz", "a1"), foxglove_mirror.compressed_image(msg, 0, ts)),
+                               (foxglove_mirror.annotations_topic("ptz", "a1"),
+                                foxglove_mirror.annotations("ptz", msg, 0, ts))):
+            assert w.write_protobuf(topic, message.encode(), *foxglove_mirror.protobuf_schema(type(message)))
     [path] = w.paths
     return path
 
@@ -76,6 +89,20 @@ def test_node_indexed_reader_matches_python(recorded):
     assert theirs["schemas"]["facefind/sim/weights/header"] == mcaplog.WEIGHTS_HEADER_SCHEMA_NAME
     assert theirs["schemas"]["facefind/sim/transitions/a0/image"] == mcaplog.FOXGLOVE_COMPRESSED_IMAGE
     assert node_counts(recorded, stream=True) == theirs | {"reader": "stream"}
+
+    # protobuf channels: decoded from the file's own FileDescriptorSet by protobufjs
+    image, notes = "facefind/ptz/transitions/a1/image", "facefind/ptz/transitions/a1/annotations"
+    assert theirs["encodings"][image] == theirs["encodings"][notes] == ["protobuf", "protobuf"]
+    assert theirs["encodings"]["facefind/sim/transitions/a0/image"] == ["jsonschema", "json"]
+    assert (theirs["schemas"][image], theirs["schemas"][notes]) == ("foxglove.CompressedImage",
+                                                                    "foxglove.ImageAnnotations")
+    assert set(theirs["decoded"]) == {image, notes}
+    img = theirs["decoded"][image]
+    assert (img["format"], img["frame_id"], img["data"]["magic"]) == ("jpeg", "a1/episode-2/step-0", "ffd8ff")
+    assert img["timestamp"] == {"seconds": 7, "nanos": 123}  # google.protobuf.Timestamp
+    ann = theirs["decoded"][notes]
+    assert len(ann["circles"]) == 1 and len(ann["points"]) == 2 and len(ann["texts"]) == 2  # cross and face box
+    assert ann["texts"][0]["text"].startswith("a6: ")  # the action taken, Table 1's row
 
 
 def test_node_reads_truncated_and_recovered_files(recorded, tmp_path):

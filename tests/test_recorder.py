@@ -6,7 +6,6 @@ Every wait is on a condition (the recorder's own stats, a process's output) with
 from __future__ import annotations
 
 import argparse
-import base64
 import contextlib
 import hashlib
 import io
@@ -27,10 +26,12 @@ import jsonschema
 import msgpack
 import numpy as np
 import pytest
+from foxglove.messages import CompressedImage, Timestamp
 from mcap.reader import make_reader
 from netutil import free_port
 
 from facefind_common import bus, mcaplog, replaytool, wire
+from facefind_common.tools import foxglove_mirror as liveview  # the live view's topics and messages
 
 REPO = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "PYTHONPATH": str(REPO), "PYTHONUNBUFFERED": "1"}
@@ -122,6 +123,42 @@ PUBLISHER = textwrap.dedent("""
 """)
 
 
+# foxglove.CompressedImage's and ImageAnnotations' protobuf field numbers (foxglove-sdk's FileDescriptorSet)
+IMAGE_DATA, IMAGE_FORMAT, IMAGE_FRAME_ID = 2, 3, 4
+NOTES_CIRCLES, NOTES_POINTS, NOTES_TEXTS = 1, 2, 3
+
+
+def pb_fields(data: bytes) -> dict[int, list]:
+    """A protobuf message's top-level fields (number -> values; length-delimited ones as bytes), read from the
+    wire format itself: no protobuf library here, and the check does not trust the SDK that wrote it."""
+    def varint(at: int) -> tuple[int, int]:
+        value = shift = 0
+        while True:
+            b = data[at]
+            value, shift, at = value | (b & 0x7F) << shift, shift + 7, at + 1
+            if b < 0x80:
+                return value, at
+
+    out: dict[int, list] = defaultdict(list)
+    at = 0
+    while at < len(data):
+        tag, at = varint(at)
+        number, kind = tag >> 3, tag & 7
+        if kind == 0:
+            value, at = varint(at)
+        elif kind == 2:
+            n, at = varint(at)
+            value, at = data[at:at + n], at + n
+        elif kind in (1, 5):
+            n = 8 if kind == 1 else 4
+            value, at = data[at:at + n], at + n
+        else:
+            raise ValueError(f"wire type {kind} at {at}")
+        out[number].append(value)
+    assert at == len(data)
+    return dict(out)
+
+
 def recorded(out: Path) -> list[mcaplog.LoggedMessage]:
     return [m for p in sorted(out.glob("*.mcap")) for m in mcaplog.iter_messages(p)]
 
@@ -178,31 +215,103 @@ def test_every_published_message_is_recorded_byte_for_byte(router, tmp_path):
         assert mine[0] == "join" and mine[-1] == "leave" and set(mine) == {"join", "leave"}, mine
     assert [m.topic for m in messages if m.topic.startswith("facefind/arm/stats/recorder")]  # its own stats
 
-    # Foxglove mirrors validate against the schemas stored in the file and hold the frames exactly.
+    # Foxglove mirrors: the live view's topics and protobuf schemas; the image is the frame as JPEG.
     with open(files[0], "rb") as f:
         summary = make_reader(f).get_summary()
-    schemas = {c.topic: json.loads(summary.schemas[c.schema_id].data) for c in summary.channels.values()}
-    image_key = "facefind/arm/transitions/pub-0/image"
+    schemas = {c.topic: summary.schemas[c.schema_id] for c in summary.channels.values()}
+    encodings = {c.topic: c.message_encoding for c in summary.channels.values()}
+    image_key, notes_key = liveview.image_topic("arm", "pub-0"), liveview.annotations_topic("arm", "pub-0")
+    assert image_key == "facefind/arm/transitions/pub-0/image"
+    for topic, name in ((image_key, "foxglove.CompressedImage"), (notes_key, "foxglove.ImageAnnotations")):
+        assert (schemas[topic].name, schemas[topic].encoding, encodings[topic]) == (name, "protobuf", "protobuf")
+    assert schemas[image_key].data == CompressedImage.get_schema().data  # the SDK's FileDescriptorSet
     images = [m for m in messages if m.topic == image_key]
     first = wire.decode(by_key["facefind/arm/transitions/pub-0"][0].data)
-    assert len(images) == sum(len(wire.decode(m.data).frames) for m in by_key["facefind/arm/transitions/pub-0"])
-    for m in images[:4]:
-        msg = json.loads(m.data)
-        jsonschema.validate(msg, schemas[image_key])
-        assert schemas[image_key]["title"] == "foxglove.CompressedImage"
-    assert all(json.loads(m.data)["format"] == "jpeg" for m in images)
-    decoded = [cv2.imdecode(np.frombuffer(base64.b64decode(json.loads(m.data)["data"]), np.uint8),
-                            cv2.IMREAD_UNCHANGED) for m in images[:len(first.frames)]]
+    n_frames = sum(len(wire.decode(m.data).frames) for m in by_key["facefind/arm/transitions/pub-0"])
+    assert len(images) == n_frames == len([m for m in messages if m.topic == notes_key])
+    fields = [pb_fields(m.data) for m in images]
+    assert all(f[IMAGE_FORMAT] == [b"jpeg"] for f in fields)
+    assert fields[0][IMAGE_FRAME_ID] == [f"pub-0/episode-{first.episode}/step-{first.first_step}".encode()]
+    decoded = [cv2.imdecode(np.frombuffer(f[IMAGE_DATA][0], np.uint8), cv2.IMREAD_UNCHANGED)
+               for f in fields[:len(first.frames)]]
     # JPEG is lossy: the mirror shows the frame (the msgpack channel keeps it exactly). Uniform noise frames
     # are JPEG's worst case; camera frames come out far closer (test_mcaplog).
     assert all(d.shape == f.shape and np.abs(d.astype(int) - f).mean() < 20
                for d, f in zip(decoded, first.frames, strict=True))
+    steps = [json.loads(m.data) for m in messages if m.topic == "facefind/arm/transitions/pub-0/step"]
+    assert len(steps) == n_frames and steps[0]["action"] == int(first.actions[0]) + 1
     plots = [json.loads(m.data) for m in messages if m.topic == "facefind/arm/stats/pub-0/plot"]
     assert len(plots) == 6
     for p in plots:
-        jsonschema.validate(p, schemas["facefind/arm/stats/pub-0/plot"])
+        jsonschema.validate(p, json.loads(schemas["facefind/arm/stats/pub-0/plot"].data))
         assert "note" not in p and p["ok"] == 1
     assert plots[0]["loss"] is None  # NaN -> null
+
+
+def test_mirror_worker_writes_the_live_views_messages(tmp_path):
+    """The recorder's mirror of a segment is, byte for byte, what the live view sends for it at the same time
+    stamp: the same JPEG CompressedImage and the same ImageAnnotations, on the same topics and schemas."""
+    from services.recorder.recorder import MirrorWorker
+
+    rng = np.random.default_rng(16)
+    t = 3
+    msg = wire.Transitions(
+        rig="ptz", actor="actor-0", episode=7, first_step=5, frames=rng.integers(0, 256, (t + 1, 84, 84), np.uint8),
+        actions=np.array([0, 3, 7], np.uint8), rewards=np.array([-0.05, -0.05, 1.0], np.float32),
+        terminated=np.array([False, False, True]), truncated=np.zeros(t, bool), weights_version=np.full(t, 4),
+        faces=np.array([[0.4, 0.4, 0.2, 0.2], [np.nan] * 4, [0.1, 0.1, 0.2, 0.2], [0.45, 0.45, 0.1, 0.1]],
+                       np.float32))
+    key, recv = bus.transitions_key("ptz", "actor-0"), 1_700_000_000_000_000_000
+    with mcaplog.McapLogWriter(tmp_path / "m", wire.SCHEMAS) as writer:
+        worker = MirrorWorker(writer, every=1, capacity=4)
+        worker.offer("transitions", key, msg.encode(), recv)
+        worker.close()
+    assert (worker.dropped, worker.errors, worker.mirrored) == (0, 0, 3 * (t + 1))
+    with open(writer.paths[0], "rb") as f:
+        reader = make_reader(f)
+        got = defaultdict(list)
+        for schema, channel, m in reader.iter_messages():
+            got[channel.topic].append((schema.name, schema.encoding, channel.message_encoding, m.log_time, m.data))
+    image, notes = liveview.image_topic("ptz", "actor-0"), liveview.annotations_topic("ptz", "actor-0")
+    assert {image, notes, liveview.step_topic("ptz", "actor-0")} <= set(got)
+    assert {(s, e, me) for s, e, me, _, _ in got[image]} == {("foxglove.CompressedImage", "protobuf", "protobuf")}
+    assert {(s, e, me) for s, e, me, _, _ in got[notes]} == {("foxglove.ImageAnnotations", "protobuf", "protobuf")}
+    for i, ((*_, at, data), (*_, notes_at, notes_data)) in enumerate(zip(got[image], got[notes], strict=True)):
+        ts = Timestamp(sec=at // 1_000_000_000, nsec=at % 1_000_000_000)
+        assert at == notes_at == recv + i * 50_000_000  # one stamp per frame, the image and its annotations
+        assert data == liveview.compressed_image(msg, i, ts).encode()  # the live view's bytes
+        assert notes_data == liveview.annotations("ptz", msg, i, ts).encode()
+        fields = pb_fields(data)
+        assert fields[IMAGE_DATA][0][:3] == b"\xff\xd8\xff" and fields[IMAGE_FORMAT] == [b"jpeg"]
+        jpeg_frame = cv2.imdecode(np.frombuffer(fields[IMAGE_DATA][0], np.uint8), cv2.IMREAD_UNCHANGED)
+        assert jpeg_frame.shape == (84, 84)
+        boxes = len(pb_fields(notes_data)[NOTES_POINTS])  # the centre cross, and the face box when there is one
+        assert boxes == (1 if i == 1 else 2)
+        assert len(pb_fields(notes_data)[NOTES_CIRCLES]) == 1 and len(pb_fields(notes_data)[NOTES_TEXTS]) == 2
+    steps = [json.loads(d) for *_, d in got[liveview.step_topic("ptz", "actor-0")]]
+    assert [s["action"] for s in steps] == [1, 4, 8, None] and steps[2]["outcome"] == "success"
+    assert got[key] == []  # the raw msgpack channel is the recorder's Zenoh callback's, not the worker's
+
+
+def test_mirror_worker_never_waits_and_counts_what_it_drops(tmp_path):
+    from services.recorder.recorder import MirrorWorker
+
+    rng = np.random.default_rng(1)
+    payload = segment(rng, "arm", "a0", 0, 4).encode()
+    with mcaplog.McapLogWriter(tmp_path / "d", wire.SCHEMAS) as writer:
+        worker = MirrorWorker(writer, every=1, capacity=1)
+        gate = threading.Event()  # the worker stalls on its first segment: the queue (1) fills, the rest drop
+        real_mirror = worker._mirror
+        worker._mirror = lambda *a: (gate.wait(10), real_mirror(*a))
+        offers = threading.Thread(target=lambda: [worker.offer("transitions", "facefind/arm/transitions/a0",
+                                                               payload, i) for i in range(20)])
+        offers.start()
+        offers.join(5)
+        assert not offers.is_alive()  # offer never waited on the stalled worker
+        gate.set()
+        worker.close()
+    assert worker.offered == 20 and 18 <= worker.dropped <= 19 and worker.errors == 0
+    assert worker.mirrored == 3 * 5 * (20 - worker.dropped)  # image, annotations, step for each of 5 frames
 
 
 def weights_message(version: int, run: str = "run-1") -> wire.Weights:

@@ -23,9 +23,12 @@ tensors) as facefind.WeightsHeader JSON on `<key>/header`; its full bytes go on 
 that reached the actors, `facefind replay` finds the full ones where they always were, and the 3.5 MB
 messages cost at most one per interval. A payload that does not decode as Weights is recorded in full.
 
-Foxglove mirrors (off with --no-mirrors), written by the worker thread off the Zenoh thread:
-- `<key>/image`: foxglove.CompressedImage (JPEG quality 80: a quarter of PNG's size on disk for these frames;
-  see docs/recording.md) of every frame of every `mirror_every`-th Transitions segment.
+Foxglove mirrors (off with --no-mirrors), written by the worker thread off the Zenoh thread, with the live
+view's topics and typed schemas (facefind_common/tools/foxglove_mirror.py), so one layout shows both:
+- `<key>/image`: foxglove.CompressedImage, protobuf (JPEG quality 80: a quarter of PNG's size on disk for these
+  frames; see docs/recording.md), `<key>/annotations`: foxglove.ImageAnnotations, protobuf (face box, centre,
+  tau circle, action), and `<key>/step`: facefind.LiveStep JSON (no Q-values: the recorder runs no network),
+  for every frame of every `mirror_every`-th Transitions segment.
   A segment carries no per-frame times, so its frames are laid out after the segment's receive time, spaced
   by the time since the previous segment on that key divided by the frame count (clamped): playback shows
   each segment at about the speed it was acted, one segment late.
@@ -50,28 +53,20 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import zenoh
 
 from facefind_common import bus, wire
-from facefind_common.mcaplog import (
-    FOXGLOVE_COMPRESSED_IMAGE,
-    WEIGHTS_HEADER_SCHEMA_NAME,
-    McapLogConfig,
-    McapLogWriter,
-    foxglove_compressed_image,
-)
+from facefind_common.mcaplog import STEP_SCHEMA_NAME, WEIGHTS_HEADER_SCHEMA_NAME, McapLogConfig, McapLogWriter
 from facefind_common.ops.progress import DEFAULT_EVERY_S, ProgressLine, add_progress_flag
 
 MIRRORED_KINDS = ("transitions", "stats", "episodes", "eval")
 MIN_FRAME_GAP_NS = 1_000_000  # mirror frame spacing bounds (see module doc)
 MAX_FRAME_GAP_NS = 200_000_000
 FIRST_FRAME_GAP_NS = 50_000_000  # no previous segment on this key: assume 20 steps per second
-# JPEG, not PNG: 480 bytes a frame on disk instead of 1836 for the default run's 84x84 states (1/4), 22 KB
-# instead of 104 KB for a 780x480 camera frame; quality 80 stays within 1 grey level (PSNR 54 dB) of the
-# frame, which the msgpack channel keeps exactly anyway (docs/recording.md).
-MIRROR_IMAGE_FORMAT = "jpeg"
-MIRROR_JPEG_QUALITY = 80
+# Mirrors in JPEG at the live view's quality (foxglove_mirror.JPEG_QUALITY), not PNG: 480 bytes a frame on
+# disk instead of 1836 for the default run's 84x84 states (1/4), 22 KB instead of 104 KB for a 780x480
+# camera frame; quality 80 stays within 1 grey level (PSNR 54 dB) of the frame, which the msgpack channel
+# keeps exactly anyway (docs/recording.md).
 MB = 1 << 20
 
 
@@ -133,6 +128,13 @@ class MirrorWorker:
     """Decodes and re-encodes for Foxglove on its own thread; `offer` (the Zenoh thread) never waits."""
 
     def __init__(self, writer: McapLogWriter, every: int, capacity: int):
+        from foxglove.messages import CompressedImage, ImageAnnotations  # the mirrors only: --no-mirrors skips it
+
+        from facefind_common.tools import foxglove_mirror
+
+        self.fox = foxglove_mirror
+        self.image_schema = foxglove_mirror.protobuf_schema(CompressedImage)
+        self.annotations_schema = foxglove_mirror.protobuf_schema(ImageAnnotations)
         self.writer = writer
         self.every = max(1, every)
         self.counter = wire.DecodeCounter()
@@ -183,19 +185,27 @@ class MirrorWorker:
             self.mirrored += 1
 
     def _mirror_frames(self, key: str, msg: wire.Transitions, recv_ns: int) -> None:
+        """Per frame the live view's three messages (foxglove_mirror), on `<key>/image`, `/annotations` and
+        `/step`: for facefind/<rig>/transitions/<src> exactly the live view's topics."""
+        fox = self.fox
+        rig = key.split("/")[1]
         n = len(msg.frames)
         previous = self._last_recv.get(key)
         self._last_recv[key] = recv_ns
         gap = FIRST_FRAME_GAP_NS if previous is None else (recv_ns - previous) // n
         gap = min(max(gap, MIN_FRAME_GAP_NS), MAX_FRAME_GAP_NS)
-        for i, frame in enumerate(msg.frames):
+        for i in range(n):
             at = recv_ns + i * gap  # the frame's place in playback (header stamp and log time alike)
-            frame_id = f"{msg.actor}/episode-{msg.episode}/step-{msg.first_step + i}"
-            data = foxglove_compressed_image(np.asarray(frame), at, frame_id, MIRROR_IMAGE_FORMAT,
-                                             MIRROR_JPEG_QUALITY)
-            if self.writer.write_json(f"{key}/image", data, FOXGLOVE_COMPRESSED_IMAGE, publish_ns=msg.ts,
-                                      recv_ns=at):
-                self.mirrored += 1
+            ts = fox.timestamp(at)  # the image and its annotations share it (the image panel pairs them by it)
+            written = (
+                self.writer.write_protobuf(f"{key}/image", fox.compressed_image(msg, i, ts)
+                                           .encode(), *self.image_schema, publish_ns=msg.ts, recv_ns=at),
+                self.writer.write_protobuf(f"{key}/annotations", fox.annotations(rig, msg, i, ts).encode(),
+                                           *self.annotations_schema, publish_ns=msg.ts, recv_ns=at),
+                self.writer.write_json(f"{key}/step", json.dumps(fox.step_record(rig, msg, i, None, None)).encode(),
+                                       STEP_SCHEMA_NAME, publish_ns=msg.ts, recv_ns=at),
+            )
+            self.mirrored += sum(written)
 
     def backlog(self) -> int:
         return self._queue.qsize()
@@ -473,7 +483,7 @@ def parse_args(argv: list[str] | None = None) -> RecorderConfig:
                    help="Zenoh endpoint to listen on (peer mode)")
     p.add_argument("--mode", choices=["client", "peer"], default=d.mode)
     p.add_argument("--prefix", default=None, help="file name prefix (default <rig or all>-<start time>)")
-    p.add_argument("--no-mirrors", action="store_true", help="no Foxglove image/plot mirrors")
+    p.add_argument("--no-mirrors", action="store_true", help="no Foxglove image/annotations/step/plot mirrors")
     p.add_argument("--mirror-every", type=int, default=d.mirror_every, help="mirror every Nth segment per key")
     p.add_argument("--flush-s", type=float, default=d.flush_s, help="flush interval (what a SIGKILL may lose)")
     p.add_argument("--rotate-mb", type=_positive_or_none, default=argparse.SUPPRESS,
