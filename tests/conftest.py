@@ -1,8 +1,17 @@
+import os
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
 import pytest
 import torch
+from netutil import free_port
 from synthetic import centred_at, make_capture
 
 from facefind_common.grid import ptz_grid
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="session")
@@ -20,3 +29,20 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
+
+
+@pytest.fixture
+def router() -> Iterator[str]:
+    """A plain (unauthenticated) Python router in its own process, as services meet it; modules that need
+    another kind (authenticated, in-process) define their own `router`."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    env = {**os.environ, "PYTHONPATH": str(REPO), "PYTHONUNBUFFERED": "1", "FACEFIND_SECRETS": ""}
+    proc = subprocess.Popen([sys.executable, "-m", "facefind_common.bus", "router", "--listen", endpoint],
+                            stdout=subprocess.PIPE, text=True, cwd=REPO, env=env)
+    try:
+        assert "router listening" in proc.stdout.readline()
+        yield endpoint
+    finally:
+        proc.terminate()
+        proc.wait(10)
+        proc.stdout.close()

@@ -68,20 +68,6 @@ def test_centring_ratio_is_the_mdps_on_the_state():
     assert centring_ratio((42.0 + TAU * 168 - 1, 32.0, 0.0, 20.0)) < TAU < centring_ratio((52.0, 32.0, 2.0, 20.0))
 
 
-@pytest.fixture
-def router() -> Iterator[str]:
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    proc = subprocess.Popen([sys.executable, "-m", "facefind_common.bus", "router", "--listen", endpoint],
-                            stdout=subprocess.PIPE, text=True, cwd=REPO, env=ENV)
-    try:
-        assert "router listening" in proc.stdout.readline()
-        yield endpoint
-    finally:
-        proc.terminate()
-        proc.wait(10)
-        proc.stdout.close()
-
-
 def feed(endpoint: str, stop: threading.Event) -> None:
     """What a short run puts on the bus: an actor's and the bridge's segments, learner stats, an evaluation
     and weights (version 7), until `stop` (at most 90 s)."""

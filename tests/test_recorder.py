@@ -18,7 +18,7 @@ import textwrap
 import threading
 import time
 from collections import defaultdict
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 
 import cv2
@@ -28,7 +28,6 @@ import numpy as np
 import pytest
 from foxglove.messages import CompressedImage, Timestamp
 from mcap.reader import make_reader
-from netutil import free_port
 
 from facefind_common import bus, mcaplog, replaytool, wire
 from facefind_common.tools import foxglove_mirror as liveview  # the live view's topics and messages
@@ -38,20 +37,6 @@ ENV = {**os.environ, "PYTHONPATH": str(REPO), "PYTHONUNBUFFERED": "1"}
 pytestmark = pytest.mark.timeout(90)
 
 
-
-
-@pytest.fixture
-def router() -> Iterator[str]:
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    proc = subprocess.Popen([sys.executable, "-m", "facefind_common.bus", "router", "--listen", endpoint],
-                            stdout=subprocess.PIPE, text=True, cwd=REPO, env=ENV)
-    try:
-        assert "router listening" in proc.stdout.readline()
-        yield endpoint
-    finally:
-        proc.terminate()
-        proc.wait(10)
-        proc.stdout.close()
 
 
 def start_recorder(endpoint: str, out: Path, *extra: str) -> subprocess.Popen:

@@ -299,8 +299,6 @@ def parse_args(argv=None) -> LearnerConfig:
         resolve_device(a.device)
     except DeviceUnavailable as e:
         p.error(f"argument --device: {e}")
-    if a.replay_ratio is not None and a.replay_ratio <= 0:
-        p.error("--replay-ratio must be > 0")
     if a.publish_every < 1 or a.checkpoint_every < 1:
         p.error("--publish-every and --checkpoint-every must be >= 1")
     if not a.checkpoint_every_s > 0:
