@@ -11,7 +11,7 @@ Then each speed flag (DQNConfig fields: bf16, channels_last, compile, batch_size
 (c) a / b: how much of the step the replay sampler and the conversion cost.
 Each row gives updates/s, samples/s (updates/s x batch: what learning speed depends on at a fixed replay
 ratio), achieved GFLOP/s and its share of the fp32 and bf16 peaks, and samples/s against today's default.
-Then the smaller variants: fused Adam, where uint8 -> float happens, how the replay gathers a batch, and
+Then the smaller variants: where uint8 -> float happens, how the replay gathers a batch, and
 which grad mode acting uses (--all).
 
 Timings interleave the variants in short chunks and take the median chunk, so drift from other users of the
@@ -138,24 +138,23 @@ def matmul_peak(dtype: torch.dtype, device: str = "cpu", n: int = 2048, seconds:
 
 # ---- speed flags ----------------------------------------------------------------------------------------------
 
-def learner_for(cfg: DQNConfig, fused: bool = False) -> DQNLearner:
-    learner = DQNLearner(cfg)
-    if fused:
-        learner.optimizer = torch.optim.Adam(learner.online.parameters(), lr=cfg.lr, eps=cfg.adam_eps, fused=True)
-    return learner
+def learner_for(cfg: DQNConfig) -> DQNLearner:
+    return DQNLearner(cfg)
 
 
 def speed_flags(args) -> dict[str, tuple[dict, dict]]:
     """name -> (DQNConfig overrides, extra learner options). batch 128 every 4 env steps keeps 32 samples per
-    env step (the replay ratio) with a quarter of the updates."""
+    env step (the replay ratio) with a quarter of the updates. The first row is the baseline of "x today":
+    fp32 with foreach Adam, the default until fused_adam (issue 15's 42 updates/s)."""
     flags = {
-        "fp32 [today's default]": ({}, {}),
+        "fp32 foreach Adam [issue baseline]": ({"fused_adam": False}, {}),
+        "fp32 [default: fused Adam]": ({}, {}),
         "fp32 contiguous (no channels_last)": ({"channels_last": False}, {}),
-        "fp32 fused Adam": ({}, {"fused": True}),
         "bf16": ({"bf16": True}, {}),
         "fp32 batch 128 / 4 steps": ({"batch_size": 128, "update_every": 4}, {}),
-        "bf16 batch 128 / 4 steps": ({"bf16": True, "batch_size": 128, "update_every": 4}, {}),
         "bf16 batch 64 / 2 steps": ({"bf16": True, "batch_size": 64, "update_every": 2}, {}),
+        "bf16 batch 128 / 4 steps": ({"bf16": True, "batch_size": 128, "update_every": 4}, {}),
+        "bf16 batch 256 / 8 steps": ({"bf16": True, "batch_size": 256, "update_every": 8}, {}),
     }
     if args.compile:
         flags["compile fp32"] = ({"compile": True}, {})

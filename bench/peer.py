@@ -19,6 +19,13 @@ Optional dependency: `.venv/bin/pip install stable-baselines3` (the `bench` extr
 
     .venv/bin/python bench/peer.py --seeds 0            # both sides, seed 0 (~5-10 min on a shared box)
     .venv/bin/python bench/peer.py --seeds 0 1 --out runs/peer
+    # facefind's speed flags (bf16 has no SB3 counterpart; the batch flags go to both sides with --set):
+    .venv/bin/python bench/peer.py --seeds 0 --facefind-set bf16=true \
+        --set batch_size=256 --set update_every=8 --set target_update_period=62 --set lr=7e-4
+
+--set KEY=VALUE (DQNConfig fields) changes the experiment on both sides; --facefind-set only facefind's
+arithmetic (bf16, fused_adam, channels_last). Evaluations come every 32,000 samples on both sides (1000
+updates at batch 32, 125 at batch 256), so both are looked at after the same amount of learning.
 """
 
 from __future__ import annotations
@@ -34,11 +41,12 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-EVAL_EVERY = 1000
+EVAL_SAMPLES = 32_000  # an evaluation every 1000 updates at batch 32
 EVAL_EPISODES, EVAL_SEED = 100, 1234  # facefind train's make_eval_fn
 
 
-def sb3_side(dataset: str, seed: int, total_env_steps: int, threshold: float, loss: str, out: Path) -> dict:
+def sb3_side(dataset: str, seed: int, total_env_steps: int, threshold: float, loss: str, out: Path,
+             overrides: list[str]) -> dict:
     """One SB3 run in this process; evaluations as {updates, success_rate, avg_steps, wall_s, cpu_s}."""
     import gymnasium as gym
     import numpy as np
@@ -60,7 +68,10 @@ def sb3_side(dataset: str, seed: int, total_env_steps: int, threshold: float, lo
 
         sb3_dqn.F = _MSE
     torch.set_num_threads(1)
-    cfg = DQNConfig()
+    from facefind_common.train import parse_overrides
+
+    cfg = DQNConfig(**parse_overrides(overrides))
+    every = EVAL_SAMPLES // cfg.batch_size
     env = gym.make("facefind/PtzReplay-v0", dataset=dataset, persons=[0])
     eval_env = make_replay_env(dataset, persons=[0])
     model = DQN(
@@ -85,8 +96,8 @@ def sb3_side(dataset: str, seed: int, total_env_steps: int, threshold: float, lo
 
         def _on_step(self) -> bool:
             u = model._n_updates
-            if u >= self.last + EVAL_EVERY:
-                self.last = u - u % EVAL_EVERY
+            if u >= self.last + every:
+                self.last = u - u % every
                 res = evaluate(eval_env, act, episodes=EVAL_EPISODES, iteration=u, seed=EVAL_SEED)
                 evals.append({"updates": u, "success_rate": res.success_rate, "avg_steps": res.avg_steps,
                               "wall_s": time.perf_counter() - self.t0, "cpu_s": time.process_time() - self.c0})
@@ -100,11 +111,16 @@ def sb3_side(dataset: str, seed: int, total_env_steps: int, threshold: float, lo
     return result
 
 
-def facefind_cmd(dataset: str, seed: int, total_env_steps: int, threshold: float, loss: str, run_dir: Path):
+def facefind_cmd(dataset: str, seed: int, total_env_steps: int, threshold: float, loss: str, run_dir: Path,
+                 overrides: list[str]):
+    from facefind_common.train import parse_overrides
+
+    every = EVAL_SAMPLES // parse_overrides(overrides).get("batch_size", 32)
     return [sys.executable, "-c", "from facefind_common.cli import main; raise SystemExit(main())", "train",
             "--rig", "ptz", "--persons", "0", "--dataset", dataset, "--until-success", str(threshold),
             "--total-env-steps", str(total_env_steps), "--run-dir", str(run_dir), "--set", f"seed={seed}",
-            "--set", f"eval_every_updates={EVAL_EVERY}", "--set", "torch_threads=1", "--set", f"loss={loss}"]
+            "--set", f"eval_every_updates={every}", "--set", "torch_threads=1", "--set", f"loss={loss}",
+            *[x for o in overrides for x in ("--set", o)]]
 
 
 def facefind_evals(run_dir: Path) -> list[dict]:
@@ -132,6 +148,10 @@ def main() -> None:
     ap.add_argument("--threshold", type=float, default=0.9)
     ap.add_argument("--sb3-loss", choices=["mse", "huber"], default="mse")
     ap.add_argument("--out", type=Path, default=ROOT / "runs" / "peer")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a DQNConfig override for both sides (the experiment: batch, lr, periods)")
+    ap.add_argument("--facefind-set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a DQNConfig override for facefind only (its arithmetic: bf16, fused_adam)")
     ap.add_argument("--sb3-only", action="store_true", help=argparse.SUPPRESS)  # the pinned child process
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
@@ -141,7 +161,7 @@ def main() -> None:
         args.dataset = str(default_capture("ptz", (0,)))
     if args.sb3_only:
         for seed in args.seeds:
-            sb3_side(args.dataset, seed, args.total_env_steps, args.threshold, args.sb3_loss, args.out)
+            sb3_side(args.dataset, seed, args.total_env_steps, args.threshold, args.sb3_loss, args.out, args.set)
         return
 
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
@@ -156,9 +176,10 @@ def main() -> None:
         sb3 = subprocess.Popen(pinned([sys.executable, __file__, "--sb3-only", "--seeds", str(seed), "--dataset",
                                        args.dataset, "--total-env-steps", str(args.total_env_steps),
                                        "--threshold", str(args.threshold), "--sb3-loss", args.sb3_loss,
-                                       "--out", str(args.out)], 0), cwd=ROOT, env=env)
+                                       "--out", str(args.out), *[x for o in args.set for x in ("--set", o)]], 0),
+                               cwd=ROOT, env=env)
         ff = subprocess.Popen(pinned(facefind_cmd(args.dataset, seed, args.total_env_steps, args.threshold,
-                                                  args.sb3_loss, run_dir), 1),
+                                                  args.sb3_loss, run_dir, args.set + args.facefind_set), 1),
                               cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         if ff.wait() != 0 or sb3.wait() != 0:
             raise SystemExit(f"seed {seed}: a side failed (facefind {ff.returncode}, sb3 {sb3.returncode})")
@@ -167,10 +188,12 @@ def main() -> None:
                  "facefind": facefind_evals(run_dir)}
         rows.append({"seed": seed, "load_start": load0[0], "load_end": load1[0],
                      **{k: first_hit(v, args.threshold) for k, v in sides.items()}, "curves": sides})
-    (args.out / "peer.json").write_text(json.dumps(rows, indent=1))
+    (args.out / "peer.json").write_text(json.dumps({"set": args.set, "facefind_set": args.facefind_set,
+                                                    "rows": rows}, indent=1))
 
     print(f"\ntime to success >= {args.threshold} on facefind/PtzReplay-v0 (person 0), one core each, "
-          f"loss {args.sb3_loss} on both, evaluation every {EVAL_EVERY} updates")
+          f"loss {args.sb3_loss} on both, evaluation every {EVAL_SAMPLES} samples; both: {args.set or 'defaults'}; "
+          f"facefind only: {args.facefind_set or 'nothing'}")
     print("| seed | side | updates | success | wall s | CPU s | load avg start-end |")
     print("|---|---|---|---|---|---|---|")
     for r in rows:

@@ -37,6 +37,8 @@ FLAGS: dict[str, list[str]] = {
     "bf16-b128": ["bf16=true", "batch_size=128", "update_every=4", "target_update_period=125", "lr=1e-3"],
     "bf16-b128-lr5e-4": ["bf16=true", "batch_size=128", "update_every=4", "target_update_period=125",
                          "lr=5e-4"],
+    # batch 256 every 8 env steps: lr by the square-root rule (Adam; the linear 4x at batch 128 was unsteady)
+    "bf16-b256": ["bf16=true", "batch_size=256", "update_every=8", "target_update_period=62", "lr=7e-4"],
     "fp32-b128": ["batch_size=128", "update_every=4", "target_update_period=125", "lr=1e-3"],
     "compile-bf16-b128": ["compile=true", "bf16=true", "batch_size=128", "update_every=4",
                           "target_update_period=125", "lr=1e-3"],

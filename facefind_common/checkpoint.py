@@ -234,6 +234,12 @@ def load(directory: str | Path, learner, config: dict, mutable: frozenset[str] =
         state.setdefault(int(i), {}).update(scalars)
     groups = [{k: (tuple(v) if isinstance(v, list) and k != "params" else v) for k, v in g.items()}
               for g in meta["optim_param_groups"]]
+    # Which kernel runs the update (fused_adam, a resume-mutable speed field) is this run's choice, not the
+    # checkpoint's: load_state_dict would otherwise bring back the saved run's fused/foreach setting.
+    for group, live in zip(groups, learner.optimizer.param_groups):
+        for k in ("fused", "foreach"):
+            if k in live:
+                group[k] = live[k]
     learner.optimizer.load_state_dict({"state": state, "param_groups": groups})
     learner.updates = int(meta["counters"]["updates"])
 

@@ -65,7 +65,8 @@ def _up(args) -> int:
                    until_success=args.until_success, time_budget=args.time_budget, record=not args.no_record,
                    bridge=not args.no_bridge, learner_args=[x for s in (args.set or []) for x in ("--set", s)],
                    dataset=args.dataset, eval_every=args.eval_every, epsilon=args.epsilon, seed=args.seed,
-                   auth=not args.no_auth, live_view_port=None if args.no_live_view else args.live_view_port)
+                   auth=not args.no_auth, live_view_port=None if args.no_live_view else args.live_view_port,
+                   augment=args.augment, randomise=args.randomise)
     return run(cfg)
 
 
@@ -111,7 +112,19 @@ def socket_hostname() -> str:
     return "actor-" + re.sub(r"[^A-Za-z0-9_.\-]", "-", socket.gethostname())[:50]
 
 
+def _checked_text(parse):
+    """argparse type that checks TEXT with parse (one clear error at the command line) and keeps the text,
+    for flags `facefind up` hands on to its services unchanged."""
+    def check(text: str) -> str:
+        parse(text)
+        return text
+    check.__name__ = getattr(parse, "__name__", "value")
+    return check
+
+
 def build_parser() -> argparse.ArgumentParser:
+    from .rl.augment import augment_arg  # the generalisation flags (docs/generalisation.md)
+
     p = cliargs.ArgumentParser(prog="facefind", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
 
@@ -163,6 +176,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "apex (the Ape-X extension: per-actor eps_i = 0.4^(1+7i/(N-1))) or a fixed number")
     u.add_argument("--seed", type=int, default=None,
                    help="seeds the learner (DQNConfig.seed) and the actors (each offsets it by its index); default 0")
+    u.add_argument("--augment", type=_checked_text(augment_arg), default=None, metavar="KEY=VALUE,...",
+                   help="replay actors: augment states (brightness, contrast, noise_std, blur_sigma, shift_pad)")
+    u.add_argument("--randomise", type=_checked_text(cliargs.randomise), default=None, metavar="KEY=VALUE,...",
+                   help="live-sim actors: per-episode domain randomisation (facefind_common/sim/randomise.py)")
     u.set_defaults(func=_up)
 
     for name in SERVICES:
@@ -206,7 +223,6 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--persons", type=cliargs.persons, default="0", help="training persons, e.g. 0-9")
     t.add_argument("--eval-persons", type=cliargs.persons, default=None,
                    help="held-out persons to evaluate on, e.g. 10-14")
-    from .rl.augment import augment_arg  # the generalisation flags (docs/generalisation.md)
 
     t.add_argument("--variants", type=cliargs.variants, default=None,
                    help="capture variants to train on, e.g. 0,1 (default: 0, or all the --dataset has)")

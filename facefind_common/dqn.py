@@ -75,11 +75,16 @@ class DQNConfig:
     # [ours, off] torch.compile (inductor) of forward + loss; needs a C compiler. Does not pay here: 1.04x at
     # fp32, 0.97x under bf16, after a 110-150 s compile at the first update (bench/learner.py --compile).
     compile: bool = False
+    # [ours] torch's fused Adam kernel: the same Adam update as the default foreach one (tests/test_dqn.py
+    # compares the weights after 20 updates) in one pass over memory. bench/learner.py: 1.2x the updates per
+    # CPU second at fp32 batch 32, where the ~30 small per-parameter kernels of foreach Adam were ~10 % of a step.
+    fused_adam: bool = True
 
     # Fields a resumed run may change: its length, its bookkeeping and how fast the arithmetic runs.
     # Changing anything else (the objective, the optimiser, the replay) would make it a different experiment.
     RESUME_MUTABLE = frozenset({"total_env_steps", "eval_every_updates", "checkpoint_every_updates",
-                                "progress_every_steps", "torch_threads", "bf16", "channels_last", "compile"})
+                                "progress_every_steps", "torch_threads", "bf16", "channels_last", "compile",
+                                "fused_adam"})
 
     def __post_init__(self):
         if self.loss not in ("mse", "huber"):
@@ -241,8 +246,10 @@ def resolve_device(device: str | torch.device) -> torch.device:
 
 
 def _adam(params, cfg: DQNConfig) -> torch.optim.Adam:
-    # torch's default (foreach) Adam. fused=True measured 0 to +8% on CPU (noise level, bench/learner.py) and
-    # silently mis-applies optimiser state whose memory layout differs from its channels_last parameter.
+    # Fused Adam walks param, grad and state as flat memory: checkpoint.load gives loaded state its
+    # parameter's (channels_last) layout, else the state would be applied to the wrong elements.
+    if cfg.fused_adam:
+        return torch.optim.Adam(params, lr=cfg.lr, eps=cfg.adam_eps, fused=True)
     return torch.optim.Adam(params, lr=cfg.lr, eps=cfg.adam_eps)
 
 

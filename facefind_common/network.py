@@ -52,12 +52,22 @@ class QNetwork(nn.Module):
         """Q-values for float frames already in [0, 1], shaped (N, 1, 84, 84)."""
         h = self.features(x)
         if not self.dueling:
-            return self.head(h)
-        adv = self.advantage(h)
-        return self.value(h) + adv - adv.mean(dim=1, keepdim=True)
+            return _out_layer_fp32(self.head, h)
+        adv = _out_layer_fp32(self.advantage, h)
+        return _out_layer_fp32(self.value, h) + adv - adv.mean(dim=1, keepdim=True)
 
     def fingerprint(self) -> str:
         return fingerprint(self)
+
+
+def _out_layer_fp32(mlp: nn.Sequential, h: torch.Tensor) -> torch.Tensor:
+    """The MLP with its last layer (256 -> actions, 2k MACs) outside any bf16 autocast: Q-values near 1 are
+    spaced 2^-8 apart in bfloat16, as coarse as the action-value differences the greedy policy ranks by."""
+    if not torch.is_autocast_enabled(h.device.type):
+        return mlp(h)
+    hidden = mlp[:-1](h)
+    with torch.autocast(h.device.type, enabled=False):
+        return mlp[-1](hidden.float())
 
 
 def scale_frames(obs: torch.Tensor) -> torch.Tensor:

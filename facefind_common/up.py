@@ -53,6 +53,8 @@ class UpConfig:
     restart: RestartPolicy = field(default_factory=RestartPolicy)  # supervision (docs/operations.md)
     camera_ports: tuple[int, int] = (52381, 8080)  # ptz: the emulator's VISCA-over-IP UDP and MJPEG HTTP ports
     live_view_port: int | None = 8765  # the Foxglove live view's WebSocket port (docs/liveview.md); None: off
+    augment: str | None = None  # replay actors' --augment (docs/generalisation.md), as typed
+    randomise: str | None = None  # live-sim actors' --randomise, as typed
 
 
 def _actor_envs(cfg: UpConfig) -> list[str]:
@@ -81,6 +83,9 @@ def commands(cfg: UpConfig, run_dir: Path, dataset: Path | None = None,
     for i, env in enumerate(_actor_envs(cfg)):
         out[f"actor-{i}"] = service_argv("services.actor", *rig, *c, "--env", env, "--persons", cfg.persons,
                                          *(data if env == "replay" else []),
+                                         *(["--augment", cfg.augment] if cfg.augment and env == "replay" else []),
+                                         *(["--randomise", cfg.randomise] if cfg.randomise and env == "sim"
+                                           else []),
                                          "--index", str(i), "--n-actors", str(cfg.actors),
                                          *([] if cfg.seed is None else ["--seed", str(cfg.seed)]),
                                          *(["--epsilon", cfg.epsilon] if cfg.epsilon != "linear" else []))

@@ -297,6 +297,18 @@ def test_bf16_update_changes_weights_and_keeps_fp32_master_weights():
     np.testing.assert_allclose(bf16.q_values(batch.obs), twin.q_values(batch.obs), rtol=1e-5, atol=1e-6)
 
 
+def test_bf16_keeps_the_output_layer_in_fp32():
+    torch.manual_seed(0)
+    net = DQNLearner(DQNConfig()).online
+    obs = torch.from_numpy(hand_batch().obs)
+    with torch.autocast("cpu", torch.bfloat16):
+        q = net(obs)
+        hidden = net.head[:-1](net.features(obs.reshape(-1, 1, 84, 84).float() / 255))
+    assert hidden.dtype == torch.bfloat16 and q.dtype == torch.float32
+    # the Q-values are the fp32 output layer applied to the bf16 hidden features, not rounded to bf16
+    torch.testing.assert_close(q, net.head[-1](hidden.float()), rtol=1e-6, atol=1e-7)
+
+
 def test_channels_last_flag_changes_the_layout_not_the_values():
     torch.manual_seed(0)
     nhwc, nchw = DQNLearner(DQNConfig()), DQNLearner(DQNConfig(channels_last=False))
@@ -307,6 +319,38 @@ def test_channels_last_flag_changes_the_layout_not_the_values():
     obs = hand_batch().obs
     np.testing.assert_allclose(nhwc.q_values(obs), nchw.q_values(obs), rtol=1e-4, atol=1e-5)
     assert nhwc.fingerprint == nchw.fingerprint
+
+
+def test_fused_adam_is_the_same_update_as_foreach_adam(tmp_path):
+    torch.manual_seed(0)
+    fused, foreach = DQNLearner(DQNConfig()), DQNLearner(DQNConfig(fused_adam=False))
+    assert fused.optimizer.param_groups[0]["fused"] and not foreach.optimizer.param_groups[0]["fused"]
+    foreach.online.load_state_dict(fused.online.state_dict())
+    foreach.sync_target()
+    fused.sync_target()
+    batch = hand_batch()
+    for _ in range(20):
+        a, b = fused.update(batch), foreach.update(batch)
+    assert a["loss"] == pytest.approx(b["loss"], rel=1e-4)
+    for (k, v), w in zip(fused.online.state_dict().items(), foreach.online.state_dict().values()):
+        torch.testing.assert_close(v, w, rtol=1e-4, atol=1e-6, msg=k)
+    # a checkpoint of either kernel resumes under the other (the live config picks the kernel), and the
+    # channels_last conv weights get their Adam state in their own layout, so the next step agrees too
+    from facefind_common import checkpoint as ckpt
+
+    ckpt.save(tmp_path, fused, DQNConfig().to_dict(), {"env_steps": 0, "episodes": 0}, np.random.default_rng(0))
+    resumed = DQNLearner(DQNConfig(fused_adam=False))
+    ckpt.load(tmp_path, resumed, DQNConfig(fused_adam=False).to_dict(), DQNConfig.RESUME_MUTABLE)
+    assert not resumed.optimizer.param_groups[0]["fused"]
+    back = DQNLearner(DQNConfig())
+    ckpt.load(tmp_path, back, DQNConfig().to_dict(), DQNConfig.RESUME_MUTABLE)
+    assert back.optimizer.param_groups[0]["fused"]
+    assert back.optimizer.state[back.online.features[2].weight]["exp_avg"].is_contiguous(
+        memory_format=torch.channels_last)
+    fused.update(batch), resumed.update(batch), back.update(batch)
+    for k, v in fused.online.state_dict().items():
+        torch.testing.assert_close(back.online.state_dict()[k], v, rtol=1e-5, atol=1e-7, msg=k)
+        torch.testing.assert_close(resumed.online.state_dict()[k], v, rtol=1e-4, atol=1e-6, msg=k)
 
 
 def test_speed_flags_may_change_on_resume_but_the_batch_may_not(tmp_path):

@@ -94,3 +94,24 @@ def test_up_seed_reaches_the_learner_and_every_actor(tmp_path):
     assert learner_args(commands(UpConfig(rig="arm"), tmp_path)["learner"][3:]).dqn.seed == 0  # unseeded: default
     pinned = commands(UpConfig(rig="arm", seed=3, learner_args=["--set", "seed=5"]), tmp_path)
     assert learner_args(pinned["learner"][3:]).dqn.seed == 5
+
+
+def test_up_hands_augment_to_replay_actors_and_randomise_to_sim_actors(tmp_path, small_ptz_capture):
+    """`facefind up --augment ... --randomise ...`: each goes to the actors whose env uses it, as the actor
+    parses it; the evaluator (clean held-out starts, the paper's protocol) gets neither; a bad value is a
+    one-line error at `up`, before anything starts."""
+    from facefind_common.up import UpConfig, commands
+    from services.actor.actor import parse_args as actor_args
+
+    cmds = commands(UpConfig(rig="ptz", env="mixed", augment="brightness=20,shift_pad=4",
+                             randomise="light_deg=30,noise_std=4"), tmp_path, small_ptz_capture)
+    parsed = {name: actor_args(argv[3:])[1] for name, argv in cmds.items() if name.startswith("actor-")}
+    replay, sim = parsed["actor-0"], parsed["actor-1"]
+    assert replay.augment.brightness == 20 and replay.augment.shift_pad == 4 and replay.randomise is None
+    assert sim.randomise is not None and sim.augment is None
+    assert "--augment" not in cmds["evaluator"] and "--randomise" not in cmds["evaluator"]
+    for flag, value, says in (("--augment", "brightness=-3", "brightness"), ("--augment", "noise_std=x", "a number"),
+                              ("--randomise", "glow=1", "light_deg")):
+        bad = subprocess.run([sys.executable, "-m", "facefind_common.cli", "up", flag, value],
+                             capture_output=True, text=True, timeout=60)
+        assert bad.returncode == 2 and f"argument {flag}:" in bad.stderr and says in bad.stderr, bad.stderr

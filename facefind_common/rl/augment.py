@@ -59,7 +59,11 @@ class AugmentConfig:
             key, sep, value = part.strip().partition("=")
             if not sep or key not in names:
                 raise ValueError(f"--augment expects key=value with key in {sorted(names)}, got {part!r}")
-            kw[key] = int(value) if key == "shift_pad" else float(value)
+            try:
+                kw[key] = int(value) if key == "shift_pad" else float(value)
+            except ValueError:
+                kind = "a whole number of pixels" if key == "shift_pad" else "a number"
+                raise ValueError(f"--augment {key} must be {kind}, got {value!r}") from None
         return cls(**kw)
 
 
