@@ -236,7 +236,7 @@ def load(directory: str | Path, learner, config: dict, mutable: frozenset[str] =
               for g in meta["optim_param_groups"]]
     # Which kernel runs the update (fused_adam, a resume-mutable speed field) is this run's choice, not the
     # checkpoint's: load_state_dict would otherwise bring back the saved run's fused/foreach setting.
-    for group, live in zip(groups, learner.optimizer.param_groups):
+    for group, live in zip(groups, learner.optimizer.param_groups, strict=False):  # a mismatch: load_state_dict says so
         for k in ("fused", "foreach"):
             if k in live:
                 group[k] = live[k]

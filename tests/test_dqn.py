@@ -332,7 +332,7 @@ def test_fused_adam_is_the_same_update_as_foreach_adam(tmp_path):
     for _ in range(20):
         a, b = fused.update(batch), foreach.update(batch)
     assert a["loss"] == pytest.approx(b["loss"], rel=1e-4)
-    for (k, v), w in zip(fused.online.state_dict().items(), foreach.online.state_dict().values()):
+    for (k, v), w in zip(fused.online.state_dict().items(), foreach.online.state_dict().values(), strict=True):
         torch.testing.assert_close(v, w, rtol=1e-4, atol=1e-6, msg=k)
     # a checkpoint of either kernel resumes under the other (the live config picks the kernel), and the
     # channels_last conv weights get their Adam state in their own layout, so the next step agrees too
