@@ -1,11 +1,12 @@
 """The shipped weights on the camera emulator, no training: `--weights pretrained:ptz` finds from held-out starts.
 
     .venv/bin/python bench/pretrained_find.py [--finds 40] [--capture data/captures/ptz-<person 0>.mcap]
+    .venv/bin/python bench/pretrained_find.py --noise 8 --variant 1    # the emulator's strongest noise, other light
 
 Starts the emulator with the pybullet scene (`services.ptz_bridge.simcam`, person 0, variant 0, 780x480,
-sensor noise 1, JPEG 90, VISCA over UDP and TCP), a Bridge acting with pretrained:ptz, and for each of
-`--finds` held-out start poses of the capture points the camera there from another controller (raw VISCA
-over TCP) and asks the bridge for one find (at most 20 steps). Prints the emulator's success and steps and,
+sensor noise 1 (--variant, --noise), JPEG 90, VISCA over UDP and TCP), a Bridge acting with pretrained:ptz, and
+for each of `--finds` held-out start poses of the capture points the camera there from another controller
+(raw VISCA over TCP) and asks the bridge for one find (at most 20 steps). Prints the emulator's success and steps and,
 for the same starts, what the same policy does on the replay capture (and the BFS oracle).
 """
 
@@ -41,13 +42,18 @@ def main() -> int:
     p.add_argument("--finds", type=int, default=40)
     p.add_argument("--capture", type=Path, default=None, help="ptz capture of person 0, variant 0 (default: rendered)")
     p.add_argument("--weights", default="pretrained:ptz")
+    p.add_argument("--noise", type=int, default=1, help="the emulator's sensor noise, +- grey levels (at most 8)")
+    p.add_argument("--variant", type=int, choices=[0, 1], default=0, help="capture variant the emulator renders")
     args = p.parse_args()
-    env = make_replay_env(args.capture or default_capture("ptz", (0,)), persons=[0], variants=[0])
+    env = make_replay_env(args.capture or default_capture("ptz", (0,), (args.variant,)), persons=[0],
+                          variants=[args.variant])
     starts = np.random.default_rng(1234).choice(env.start_ids("eval"), size=args.finds, replace=False)
     ref = evaluate(env, greedy(load_network(args.weights)), starts=starts)
     cam = subprocess.Popen([sys.executable, "-m", "services.ptz_bridge.simcam", "--persons", "0", "--serial-port",
                             "-1", "--tcp-port", "0", "--udp-port", "0", "--http-port", "0", "--time-scale", "0.05",
-                            "--jpeg-quality", "90", "--run-for", "600"], cwd=REPO, stdout=subprocess.PIPE, text=True)
+                            "--jpeg-quality", "90", "--run-for", "600",
+                            "--noise", str(args.noise), "--variant", str(args.variant)],
+                           cwd=REPO, stdout=subprocess.PIPE, text=True)
     t0 = time.perf_counter()
     outcomes, steps = [], []
     try:
@@ -84,7 +90,8 @@ def main() -> int:
         cam.terminate()
         cam.wait(10)
     success = np.mean([o == "success" for o in outcomes])
-    print(f"emulator, {args.weights}: {len(outcomes)} finds, success {success:.2f}, "
+    print(f"emulator (variant {args.variant}, noise {args.noise}), {args.weights}: {len(outcomes)} finds, "
+          f"success {success:.2f}, "
           f"steps {np.mean(steps):.2f}, aborted {outcomes.count('aborted')}; replay capture, same starts: success "
           f"{ref.success_rate:.2f}, steps {ref.avg_steps:.2f}, BFS oracle {ref.oracle_steps:.2f} "
           f"({time.perf_counter() - t0:.0f} s)")

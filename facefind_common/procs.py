@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import functools
 import os
 import signal
 import subprocess
@@ -19,20 +20,27 @@ from pathlib import Path
 _PR_SET_PDEATHSIG = 1
 
 
-def _die_with_parent() -> None:  # runs in the child between fork and exec
+def _die_with_parent(nice: int = 0) -> None:  # runs in the child between fork and exec
     with contextlib.suppress(OSError):
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+    if nice:
+        os.nice(nice)
 
 
 class Child:
-    def __init__(self, name: str, argv: list[str], log: Path | None = None, env: dict | None = None):
+    """`nice`: added to the child's CPU niceness (0: the parent's), for services that should only take what
+    the others leave."""
+
+    def __init__(self, name: str, argv: list[str], log: Path | None = None, env: dict | None = None,
+                 nice: int = 0):
         self.name = name
         self.argv = argv
+        self.nice = nice
         self.log_path = log
         self._log = open(log, "ab") if log else subprocess.DEVNULL
         full_env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
         self.proc = subprocess.Popen(argv, stdout=self._log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                     env=full_env, preexec_fn=_die_with_parent)
+                                     env=full_env, preexec_fn=functools.partial(_die_with_parent, nice))
 
     @property
     def alive(self) -> bool:

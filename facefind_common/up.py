@@ -64,6 +64,18 @@ def _actor_envs(cfg: UpConfig) -> list[str]:
     return [("sim" if i % 2 else "replay") for i in range(cfg.actors)]
 
 
+# Live-sim actors, the emulated camera and its bridge render a frame for every step: on 2 cores they took
+# ~1 core between them and left the learner ~0.55 of one (ps, 30 s into `up`). Niced, they get what the
+# learner, the evaluator and the replay actors leave, and learning per wall second is set by the learner.
+BACKGROUND_NICE = 10
+
+
+def background_services(cfg: UpConfig) -> set[str]:
+    """The services `up` starts at BACKGROUND_NICE: those whose every step renders a frame."""
+    sims = {f"actor-{i}" for i, env in enumerate(_actor_envs(cfg)) if env == "sim"}
+    return sims | ({"camera-emulator", "bridge"} if cfg.rig == "ptz" and cfg.bridge else set())
+
+
 def commands(cfg: UpConfig, run_dir: Path, dataset: Path | None = None,
              eval_dataset: Path | None = None) -> dict[str, list[str]]:
     """name -> argv, the same command lines as compose.yaml (with the router on loopback)."""
@@ -146,9 +158,11 @@ def run(cfg: UpConfig) -> int:
         with bus.open_session("client", connect=[f"tcp/127.0.0.1:{cfg.port}"],
                               extra=auth.client_settings("operator", secrets) if secrets else None) as session:
             board = StatusBoard(session, cfg.rig)
+            background = background_services(cfg)
             for name, argv in cmds.items():
                 if name != "router":
-                    sup.start(name, argv, run_dir / "logs" / f"{name}.log", env=child_env)
+                    sup.start(name, argv, run_dir / "logs" / f"{name}.log", env=child_env,
+                              nice=BACKGROUND_NICE if name in background else 0)
             print(f"facefind up: rig {cfg.rig}, run folder {run_dir}, logs in {run_dir / 'logs'}", flush=True)
             if cfg.live_view_port is not None:
                 print(f"facefind up: live view on ws://127.0.0.1:{cfg.live_view_port} (Foxglove or Lichtblick; "

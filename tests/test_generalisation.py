@@ -15,6 +15,7 @@ from synthetic import centred_at, make_capture, small_ptz_grid
 
 from facefind_common import dataset as ds
 from facefind_common.envs import make_replay_env, make_sim_env
+from facefind_common.rl import pretrained
 from facefind_common.rl.augment import AugmentConfig, AugmentedObservations, Draw, augment
 from facefind_common.rl.pretrained import greedy, load_network, resolve_weights
 from facefind_common.sim import randomise as rnd
@@ -209,11 +210,23 @@ def test_more_persons_leave_the_original_24_unchanged_and_reserve_test_faces():
 
 # --- shipped weights -------------------------------------------------------------------------------------------
 
-def test_pretrained_ptz_loads_and_runs_one_greedy_episode(small_ptz_capture):
-    path = resolve_weights("pretrained:ptz")
+@pytest.fixture(scope="module")
+def full_arm_capture(tmp_path_factory):
+    """A synthetic capture on the real arm grid (21 x 5 x 65), for the arm weights' episode."""
+    from facefind_common.grid import arm_grid
+
+    return make_capture(tmp_path_factory.mktemp("armcap") / "arm-p0.mcap", arm_grid(), centred_at((10, 2, 32)))
+
+
+@pytest.mark.parametrize("rig", ["ptz", "arm"])
+def test_pretrained_weights_load_and_run_one_greedy_episode(rig, request):
+    path = resolve_weights(f"pretrained:{rig}")
     assert path.is_file() and path.suffix == ".safetensors"
-    env = make_replay_env(small_ptz_capture)
-    act = greedy(load_network("pretrained:ptz"))
+    card = path.with_suffix(".md").read_text()
+    assert pretrained.sha256(path) in card  # the model card names the file it describes
+    capture = request.getfixturevalue("small_ptz_capture" if rig == "ptz" else "full_arm_capture")
+    env = make_replay_env(capture)
+    act = greedy(load_network(f"pretrained:{rig}"))
     obs, info = env.reset(options={"start": int(env.start_ids("eval")[0])})
     for _ in range(env.max_steps):
         obs, _, term, trunc, info = env.step(int(act(obs[None])[0]))

@@ -76,6 +76,35 @@ def test_a_child_that_ran_stably_restarts_after_the_initial_backoff(tmp_path):
     assert waits[:3] == [0.05, 0.1, 0.05]
 
 
+def test_a_niced_service_keeps_its_niceness_across_restarts(tmp_path):
+    """`facefind up` starts the services whose every step renders a frame at BACKGROUND_NICE, so the learner
+    gets the CPU first; a restarted one comes back niced too."""
+    from facefind_common.up import BACKGROUND_NICE, UpConfig, background_services
+
+    assert background_services(UpConfig(rig="ptz", env="mixed", actors=2)) == {"actor-1", "camera-emulator", "bridge"}
+    assert background_services(UpConfig(rig="ptz", env="replay", bridge=False)) == set()
+    assert background_services(UpConfig(rig="arm", env="sim", actors=2)) == {"actor-0", "actor-1"}
+    base = os.getpriority(os.PRIO_PROCESS, 0)
+    sup = Supervisor(RestartPolicy(backoff_initial_s=0.05), log=lambda _: None)
+    sup.start("sim", [sys.executable, "-c", "import time; time.sleep(60)"], nice=BACKGROUND_NICE)
+    sup.start("learner", [sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        first = sup.services["sim"].child.proc.pid
+        assert os.getpriority(os.PRIO_PROCESS, first) == min(19, base + BACKGROUND_NICE)
+        assert os.getpriority(os.PRIO_PROCESS, sup.services["learner"].child.proc.pid) == base
+        os.kill(first, signal.SIGKILL)
+        def restarted():
+            sup.poll()
+            c = sup.services["sim"].child
+            return c if c is not None and c.proc.pid != first else None
+
+        child = wait_for(restarted, 30, "the restart")
+        assert sup.services["sim"].restarts == 1
+        assert os.getpriority(os.PRIO_PROCESS, child.proc.pid) == min(19, base + BACKGROUND_NICE)
+    finally:
+        sup.stop_all()
+
+
 # -- facefind up end to end ---------------------------------------------------------------------------------
 
 UP_DRIVER = """

@@ -44,6 +44,7 @@ class Supervised:
     argv: list[str]
     log: Path | None
     env: dict | None
+    nice: int = 0  # CPU niceness added to each of its processes (procs.Child)
     child: Child | None = None
     started: float = 0.0  # time.monotonic() of the current process's start
     restarts: int = 0
@@ -70,9 +71,10 @@ class Supervisor:
         self.services: dict[str, Supervised] = {}
         self.crash_loop: str | None = None  # the name of the child whose crash loop ended the run
 
-    def start(self, name: str, argv: list[str], log: Path | None = None, env: dict | None = None) -> Child:
-        s = self.services[name] = Supervised(name, argv, log, env, backoff_s=self.policy.backoff_initial_s)
-        s.child, s.started = Child(name, argv, log, env=env), time.monotonic()
+    def start(self, name: str, argv: list[str], log: Path | None = None, env: dict | None = None,
+              nice: int = 0) -> Child:
+        s = self.services[name] = Supervised(name, argv, log, env, nice, backoff_s=self.policy.backoff_initial_s)
+        s.child, s.started = Child(name, argv, log, env=env, nice=nice), time.monotonic()
         self._save_state()
         return s.child
 
@@ -106,7 +108,7 @@ class Supervisor:
                 s.restarts += 1
                 s.recent.append(now)
                 s.last_restart = time.time()
-                s.child, s.started = Child(s.name, s.argv, s.log, env=s.env), now
+                s.child, s.started = Child(s.name, s.argv, s.log, env=s.env, nice=s.nice), now
                 self.log(f"facefind up: restarted {s.name} (restart {s.restarts})")
                 changed = True
         if changed:
