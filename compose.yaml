@@ -83,8 +83,11 @@ services:
       timeout: 10s
       retries: 4
 
+  # Every step of the live-sim actor, the emulator and the bridge renders a frame: a low CPU weight gives
+  # the learner the cores first, as `facefind up` does with nice 10 (docs/operations.md, CPU priority).
   actor-sim:
     <<: *facefind
+    cpu_shares: 128
     command: ["python", "-m", "services.actor", "--rig", "ptz", "--connect", "tcp/router:7447",
               "--env", "sim", "--persons", "0", "--id", "actor-sim", "--epsilon", "linear"]
 
@@ -109,6 +112,7 @@ services:
 
   camera-emulator:
     <<: *facefind
+    cpu_shares: 128
     depends_on: []
     command: ["python", "-m", "services.ptz_bridge.simcam", "--host", "0.0.0.0", "--persons", "0",
               "--time-scale", "0.25"]
@@ -120,6 +124,7 @@ services:
 
   bridge:
     <<: *facefind
+    cpu_shares: 128
     depends_on:
       secrets:
         condition: service_completed_successfully

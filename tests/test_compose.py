@@ -90,6 +90,18 @@ def test_router_is_published_on_loopback_unless_asked():
     assert port.startswith("${FACEFIND_ROUTER_BIND:-127.0.0.1}:") and defaults(port) == "127.0.0.1:7447:7447"
 
 
+def test_rendering_services_yield_the_cpu_as_up_nices_them():
+    """The services `facefind up` starts niced get a low CPU weight in Compose; the learner keeps the default."""
+    from facefind_common.up import UpConfig, background_services
+
+    services = load(ROOT / "compose.yaml")["services"]
+    assert background_services(UpConfig(rig="ptz", env="mixed", actors=2)) == {"actor-1", "camera-emulator", "bridge"}
+    for name in ("actor-sim", "camera-emulator", "bridge"):  # compose's names for those three
+        assert services[name]["cpu_shares"] < 1024, name
+    for name in ("learner", "actor", "evaluator", "router"):
+        assert "cpu_shares" not in services[name], name
+
+
 def test_learner_checkpoints_into_the_runs_volume():
     learner = load(ROOT / "compose.yaml")["services"]["learner"]
     command = learner["command"]
