@@ -67,9 +67,9 @@ class DQNConfig:
     seed: int = 0  # [ours]
     # --- speed (may change on resume: the same maths, other arithmetic or memory layout) ---
     # [ours, off] forward and loss under torch.autocast(bfloat16); weights, gradients and Adam stay fp32
-    # (master weights), Q-values and the TD target are cast back to fp32 before the loss. Acting and
-    # evaluation stay fp32. bench/learner.py, AMX CPU, batch 32: 1.44x the fp32 updates per CPU second.
-    # Off until docs/performance.md's seeds show it learns as fast per update on both rigs.
+    # (master weights), the output layer, Q-values and the TD target stay fp32. Acting and evaluation stay
+    # fp32. bench/learner.py, AMX CPU, batch 32: 1.47x the fp32 updates per CPU second. Off: on ptz it needed
+    # 3000-5000 updates to success 0.9 where fp32 needs 2000-3000 (docs/performance.md, 3 seeds per rig).
     bf16: bool = False
     channels_last: bool = True  # [ours] NHWC weights: 1.08x updates per CPU second at fp32 (bench/learner.py)
     # [ours, off] torch.compile (inductor) of forward + loss; needs a C compiler. Does not pay here: 1.04x at
