@@ -65,8 +65,9 @@ def _actor_envs(cfg: UpConfig) -> list[str]:
 
 
 # Live-sim actors, the emulated camera and its bridge render a frame for every step: on 2 cores they took
-# ~1 core between them and left the learner ~0.55 of one (ps, 30 s into `up`). Niced, they get what the
-# learner, the evaluator and the replay actors leave, and learning per wall second is set by the learner.
+# ~1 core between them (the live-sim actor alone 2/3 of one) and left the learner ~0.55 of one (ps, 30 s
+# into `up`). Niced, they get what the learner, the evaluator and the replay actors leave, and learning per
+# wall second is set by the learner.
 BACKGROUND_NICE = 10
 
 
