@@ -138,38 +138,34 @@ def matmul_peak(dtype: torch.dtype, device: str = "cpu", n: int = 2048, seconds:
 
 # ---- speed flags ----------------------------------------------------------------------------------------------
 
-def learner_for(cfg: DQNConfig) -> DQNLearner:
-    return DQNLearner(cfg)
-
-
-def speed_flags(args) -> dict[str, tuple[dict, dict]]:
-    """name -> (DQNConfig overrides, extra learner options). batch 128 every 4 env steps keeps 32 samples per
+def speed_flags(args) -> dict[str, dict]:
+    """name -> DQNConfig overrides. batch 128 every 4 env steps keeps 32 samples per
     env step (the replay ratio) with a quarter of the updates. The first row is the baseline of "x today":
     fp32 with foreach Adam, the default until fused_adam (issue 15's 42 updates/s)."""
     flags = {
-        "fp32 foreach Adam [issue baseline]": ({"fused_adam": False}, {}),
-        "fp32 [default: fused Adam]": ({}, {}),
-        "fp32 contiguous (no channels_last)": ({"channels_last": False}, {}),
-        "bf16": ({"bf16": True}, {}),
-        "fp32 batch 128 / 4 steps": ({"batch_size": 128, "update_every": 4}, {}),
-        "bf16 batch 64 / 2 steps": ({"bf16": True, "batch_size": 64, "update_every": 2}, {}),
-        "bf16 batch 128 / 4 steps": ({"bf16": True, "batch_size": 128, "update_every": 4}, {}),
-        "bf16 batch 256 / 8 steps": ({"bf16": True, "batch_size": 256, "update_every": 8}, {}),
+        "fp32 foreach Adam [issue baseline]": {"fused_adam": False},
+        "fp32 [default: fused Adam]": {},
+        "fp32 contiguous (no channels_last)": {"channels_last": False},
+        "bf16": {"bf16": True},
+        "fp32 batch 128 / 4 steps": {"batch_size": 128, "update_every": 4},
+        "bf16 batch 64 / 2 steps": {"bf16": True, "batch_size": 64, "update_every": 2},
+        "bf16 batch 128 / 4 steps": {"bf16": True, "batch_size": 128, "update_every": 4},
+        "bf16 batch 256 / 8 steps": {"bf16": True, "batch_size": 256, "update_every": 8},
     }
     if args.compile:
-        flags["compile fp32"] = ({"compile": True}, {})
-        flags["compile bf16"] = ({"compile": True, "bf16": True}, {})
-        flags["compile bf16 batch 128 / 4"] = ({"compile": True, "bf16": True, "batch_size": 128,
-                                                "update_every": 4}, {})
+        flags["compile fp32"] = {"compile": True}
+        flags["compile bf16"] = {"compile": True, "bf16": True}
+        flags["compile bf16 batch 128 / 4"] = {"compile": True, "bf16": True, "batch_size": 128,
+                                                "update_every": 4}
     return flags
 
 
 def time_flags(flags, base: DQNConfig, replay, rng, chunk_s: float, reps: int) -> dict:
     """{name: (cfg, {"full": (wall, cpu), "raw": (wall, cpu)}, compile_s)} per update, interleaved chunks."""
     fns, cfgs, compile_s = {}, {}, {}
-    for name, (over, extra) in flags.items():
+    for name, over in flags.items():
         cfg = dataclasses.replace(base, **over)
-        learner = learner_for(cfg, **extra)
+        learner = DQNLearner(cfg)
         sample_rng = np.random.default_rng(1)
         resident = resident_batch(learner, cfg.batch_size, rng)
         t0 = time.perf_counter()

@@ -16,22 +16,12 @@ import time
 from pathlib import Path
 
 import pytest
-from netutil import free_port
+from netutil import free_port, wait_for
 
 from facefind_common.ops.supervise import RestartPolicy, Supervisor
 from facefind_common.procs import service_argv
 
 REPO = Path(__file__).resolve().parents[1]
-
-
-def wait_for(predicate, timeout: float, what: str, step: float = 0.1):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(step)
-    raise AssertionError(f"not within {timeout:.0f} s: {what}")
 
 
 # -- the Supervisor on its own: back-off, stable reset, crash loop ------------------------------------------

@@ -279,6 +279,22 @@ def randomise(text: str):
     return randomise_arg(text)
 
 
+# -- KEY=VALUE lists (--augment, --randomise) ----------------------------------------------------------------
+def key_values(text: str, flag: str, convert: dict[str, Callable[[str], object]], kind: dict[str, str]) -> dict:
+    """'a=1,b=2' -> {key: convert[key](value)} for --augment and --randomise; ValueError naming the flag and
+    the key (with the allowed keys, or what its value must be: kind[key], default 'a number')."""
+    out: dict = {}
+    for part in text.split(","):
+        key, sep, value = part.strip().partition("=")
+        if not sep or key not in convert:
+            raise ValueError(f"{flag} expects key=value with key in {sorted(convert)}, got {part!r}")
+        try:
+            out[key] = convert[key](value)
+        except ValueError:
+            raise ValueError(f"{flag} {key} must be {kind.get(key, 'a number')}, got {value!r}") from None
+    return out
+
+
 # -- DQNConfig overrides -------------------------------------------------------------------------------------
 @_type
 def dqn_override(text: str) -> str:

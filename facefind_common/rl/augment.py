@@ -17,12 +17,13 @@ episode; fresh noise every frame), which is the domain randomisation the replay 
 
 from __future__ import annotations
 
-import argparse
 from dataclasses import asdict, dataclass, fields
 
 import cv2
 import gymnasium as gym
 import numpy as np
+
+from ..ops.cliargs import _type, key_values
 
 
 @dataclass(frozen=True)
@@ -53,26 +54,12 @@ class AugmentConfig:
         """'brightness=20,noise_std=4,shift_pad=4' -> AugmentConfig; None or '' -> all off."""
         if not text:
             return cls()
-        names = {f.name: f.type for f in fields(cls)}
-        kw: dict = {}
-        for part in text.split(","):
-            key, sep, value = part.strip().partition("=")
-            if not sep or key not in names:
-                raise ValueError(f"--augment expects key=value with key in {sorted(names)}, got {part!r}")
-            try:
-                kw[key] = int(value) if key == "shift_pad" else float(value)
-            except ValueError:
-                kind = "a whole number of pixels" if key == "shift_pad" else "a number"
-                raise ValueError(f"--augment {key} must be {kind}, got {value!r}") from None
+        convert = {f.name: (int if f.name == "shift_pad" else float) for f in fields(cls)}
+        kw = key_values(text, "--augment", convert, {"shift_pad": "a whole number of pixels"})
         return cls(**kw)
 
 
-def augment_arg(text: str) -> AugmentConfig:
-    """argparse type for --augment."""
-    try:
-        return AugmentConfig.parse(text)
-    except ValueError as e:
-        raise argparse.ArgumentTypeError(str(e)) from e
+augment_arg = _type(AugmentConfig.parse)  # argparse type for --augment: its ValueError is the message
 
 
 @dataclass(frozen=True)

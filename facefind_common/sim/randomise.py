@@ -20,13 +20,13 @@ the detector on the randomised frame, as a real camera's would.
 
 from __future__ import annotations
 
-import argparse
 import math
 from dataclasses import asdict, dataclass, fields, replace
 
 import cv2
 import numpy as np
 
+from ..ops.cliargs import _type, key_values
 from .room import RoomConfig
 from .scene import Light
 
@@ -76,26 +76,17 @@ class Randomisation:
         """'light_deg=20,noise_std=3,jpeg_quality=40-90' -> Randomisation; None or '' -> all off."""
         if not text:
             return cls()
-        names = {f.name for f in fields(cls)}
-        kw: dict = {}
-        for part in text.split(","):
-            key, sep, value = part.strip().partition("=")
-            if not sep or key not in names:
-                raise ValueError(f"--randomise expects key=value with key in {sorted(names)}, got {part!r}")
-            if key == "jpeg_quality":
-                lo, _, hi = value.partition("-")
-                kw[key] = (int(lo), int(hi or lo))
-            else:
-                kw[key] = float(value)
+        convert = {f.name: (_int_range if f.name == "jpeg_quality" else float) for f in fields(cls)}
+        kw = key_values(text, "--randomise", convert, {"jpeg_quality": "a quality or a range like 40-90"})
         return cls(**kw)
 
 
-def randomise_arg(text: str) -> Randomisation:
-    """argparse type for --randomise."""
-    try:
-        return Randomisation.parse(text)
-    except ValueError as e:
-        raise argparse.ArgumentTypeError(str(e)) from e
+def _int_range(value: str) -> tuple[int, int]:
+    lo, _, hi = value.partition("-")
+    return int(lo), int(hi or lo)
+
+
+randomise_arg = _type(Randomisation.parse)  # argparse type for --randomise: its ValueError is the message
 
 
 @dataclass(frozen=True)
