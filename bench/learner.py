@@ -42,6 +42,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from facefind_common.dqn import DQNConfig, DQNLearner, make_replay  # noqa: E402
+from facefind_common.network import QNetwork  # noqa: E402
 from facefind_common.replay import ReplayBuffer, Segment  # noqa: E402
 
 SEGMENT_STEPS = 20  # the paper's episode cap: one segment per episode
@@ -107,8 +108,6 @@ def forward_macs(net: torch.nn.Module) -> int:
 def update_flops(cfg: DQNConfig) -> float:
     """FLOPs of one update: target forward on s', online forward on s, backward ~2x that forward (input and
     weight gradients), plus the online forward on s' for double DQN. 1 MAC = 2 FLOPs."""
-    from facefind_common.network import QNetwork
-
     fwd = 2 * forward_macs(QNetwork(cfg.n_actions, cfg.dueling))
     passes = 1 + 1 + 2 + (1 if cfg.double_dqn else 0)
     return float(fwd * passes * cfg.batch_size)
@@ -141,19 +140,22 @@ def matmul_peak(dtype: torch.dtype, device: str = "cpu", n: int = 2048, seconds:
 def speed_flags(args) -> dict[str, dict]:
     """name -> DQNConfig overrides. batch 128 every 4 env steps keeps 32 samples per
     env step (the replay ratio) with a quarter of the updates. The first row is the baseline of "x today":
-    fp32 with foreach Adam, the default until fused_adam (issue 15's 42 updates/s)."""
+    fp32 with foreach Adam and glibc's malloc defaults, the default before issue 15 (its 42 updates/s).
+    Rows with keep_freed_memory=false are timed first, before any learner sets the process-wide malloc options."""
     flags = {
-        "fp32 foreach Adam [issue baseline]": {"fused_adam": False},
-        "fp32 [default: fused Adam]": {},
-        "fp32 contiguous (no channels_last)": {"channels_last": False},
-        "bf16": {"bf16": True},
-        "fp32 batch 128 / 4 steps": {"batch_size": 128, "update_every": 4},
+        "fp32 foreach Adam, glibc malloc [issue]": {"fused_adam": False, "keep_freed_memory": False, "bf16": False},
+        "fp32 fused Adam, glibc malloc": {"keep_freed_memory": False, "bf16": False},
+        "fp32 fused, keep freed memory": {"bf16": False},
+        "fp32 contiguous (no channels_last)": {"bf16": False, "channels_last": False},
+        "default (bf16=auto)": {},
+        "bf16 (conv 1 by patches; FC fp32)": {"bf16": True},
+        "fp32 batch 128 / 4 steps": {"bf16": False, "batch_size": 128, "update_every": 4},
         "bf16 batch 64 / 2 steps": {"bf16": True, "batch_size": 64, "update_every": 2},
         "bf16 batch 128 / 4 steps": {"bf16": True, "batch_size": 128, "update_every": 4},
         "bf16 batch 256 / 8 steps": {"bf16": True, "batch_size": 256, "update_every": 8},
     }
     if args.compile:
-        flags["compile fp32"] = {"compile": True}
+        flags["compile fp32"] = {"compile": True, "bf16": False}
         flags["compile bf16"] = {"compile": True, "bf16": True}
         flags["compile bf16 batch 128 / 4"] = {"compile": True, "bf16": True, "batch_size": 128,
                                                 "update_every": 4}
@@ -161,7 +163,13 @@ def speed_flags(args) -> dict[str, dict]:
 
 
 def time_flags(flags, base: DQNConfig, replay, rng, chunk_s: float, reps: int) -> dict:
-    """{name: (cfg, {"full": (wall, cpu), "raw": (wall, cpu)}, compile_s)} per update, interleaved chunks."""
+    """{name: (cfg, {"full": (wall, cpu), "raw": (wall, cpu)}, compile_s)} per update, interleaved chunks;
+    the glibc-default rows as a first group (keep_freed_memory cannot be undone in a process)."""
+    glibc = {k: v for k, v in flags.items() if v.get("keep_freed_memory") is False}
+    if glibc and len(glibc) < len(flags):
+        rest = {k: v for k, v in flags.items() if k not in glibc}
+        first = time_flags(glibc, base, replay, rng, chunk_s, reps)
+        return {**first, **time_flags(rest, base, replay, rng, chunk_s, reps)}
     fns, cfgs, compile_s = {}, {}, {}
     for name, over in flags.items():
         cfg = dataclasses.replace(base, **over)
@@ -328,7 +336,7 @@ def main() -> None:
             w, _ = matmul_peak(dt or torch.float32, "cuda", n=8192)
             print(f"  cuda {k} ({torch.cuda.get_device_name()}), 8192x8192: {w:9.1f} GFLOP/s")
         torch.backends.cuda.matmul.allow_tf32 = False
-    macs = forward_macs(DQNLearner(cfg).online)
+    macs = forward_macs(QNetwork())
     print(f"\nnetwork: {macs / 1e6:.2f} M MACs per frame forward; update at batch {cfg.batch_size}: "
           f"{update_flops(cfg) / 1e9:.3f} GFLOP (fwd s' + fwd s + bwd 2x; 4 forward passes' worth)")
 

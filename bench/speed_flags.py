@@ -10,6 +10,7 @@ a shared machine (wall time grows with the other users' load); the load average 
     .venv/bin/python bench/speed_flags.py --rigs ptz --seeds 0 1 2             # run the matrix, print the table
     .venv/bin/python bench/speed_flags.py --flags fp32 bf16 --rigs ptz arm
     .venv/bin/python bench/speed_flags.py --summarize runs/speed-flags         # re-print from finished runs
+    .venv/bin/python bench/speed_flags.py --curves runs/a runs/b --out DIR      # whole runs' success curves
 
 Results land in runs/speed-flags/<rig>-<flag>-s<seed>/ (the run folders) and runs/speed-flags/results.json;
 the table also goes to speed_flags.png there.
@@ -32,14 +33,22 @@ ROOT = Path(__file__).resolve().parents[1]
 # name -> --set overrides. batch 128 every 4 env steps keeps 32 samples per env step (replay ratio 32) with a
 # quarter of the updates; the target period keeps its 500 env steps; lr by the linear scaling rule (4x).
 FLAGS: dict[str, list[str]] = {
-    "fp32": [],
+    "default": [],  # today's DQNConfig: bf16=auto (bf16 on this AMX CPU), target copied every 250 updates
+    "fp32": ["bf16=false"],
     "bf16": ["bf16=true"],
     "bf16-b128": ["bf16=true", "batch_size=128", "update_every=4", "target_update_period=125", "lr=1e-3"],
     "bf16-b128-lr5e-4": ["bf16=true", "batch_size=128", "update_every=4", "target_update_period=125",
                          "lr=5e-4"],
     # batch 256 every 8 env steps: lr by the square-root rule (Adam; the linear 4x at batch 128 was unsteady)
     "bf16-b256": ["bf16=true", "batch_size=256", "update_every=8", "target_update_period=62", "lr=7e-4"],
-    "fp32-b128": ["batch_size=128", "update_every=4", "target_update_period=125", "lr=1e-3"],
+    "fp32-b128": ["bf16=false", "batch_size=128", "update_every=4", "target_update_period=125", "lr=1e-3"],
+    # a shorter target period: the target is copied every 100 / 250 updates (not 500); the same maths otherwise
+    "fp32-t100": ["bf16=false", "target_update_period=100"],
+    "fp32-t250": ["bf16=false", "target_update_period=250"],
+    "fp32-t500": ["bf16=false", "target_update_period=500"],  # the defaults before this round
+    "bf16-t250": ["bf16=true", "target_update_period=250"],
+    "bf16-b128-t62": ["bf16=true", "batch_size=128", "update_every=4", "target_update_period=62", "lr=5e-4"],
+    "bf16-b256-t31": ["bf16=true", "batch_size=256", "update_every=8", "target_update_period=31", "lr=7e-4"],
     "compile-bf16-b128": ["compile=true", "bf16=true", "batch_size=128", "update_every=4",
                           "target_update_period=125", "lr=1e-3"],
 }
@@ -147,6 +156,33 @@ def plot(results: list[dict], path: Path) -> None:
     fig.savefig(path, dpi=110)
 
 
+def plot_curves(run_dirs: list[Path], path: Path) -> None:
+    """Success against updates for whole runs (no --until-success), one line per run folder."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rigs = sorted({json.loads((d / "config.json").read_text())["env"]["rig"] for d in run_dirs})
+    fig, axes = plt.subplots(1, len(rigs), figsize=(6 * len(rigs), 3.6), squeeze=False)
+    for d in run_dirs:
+        cfg = json.loads((d / "config.json").read_text())
+        rows = [json.loads(x) for x in (d / "metrics.jsonl").read_text().splitlines() if x.strip()]
+        evals = [r for r in rows if r.get("kind") == "eval"]
+        ax = axes[0][rigs.index(cfg["env"]["rig"])]
+        ax.plot([e.get("updates", e.get("iteration")) for e in evals], [e["success_rate"] for e in evals],
+                marker="o", label=d.name)
+    for ax, rig in zip(axes[0], rigs, strict=True):
+        ax.set_title(f"{rig}: success on 100 held-out starts", fontsize=9)
+        ax.set_xlabel("updates")
+        ax.set_ylim(0, 1.02)
+        ax.axhline(0.9, color="grey", lw=0.5)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    print(f"figure: {path}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--rigs", nargs="+", default=["ptz"], choices=["ptz", "arm"])
@@ -156,7 +192,13 @@ def main() -> None:
     ap.add_argument("--total-env-steps", type=int, default=None, help="run length bound (default per rig)")
     ap.add_argument("--out", type=Path, default=ROOT / "runs" / "speed-flags")
     ap.add_argument("--summarize", type=Path, default=None, metavar="DIR", help="only read finished runs in DIR")
+    ap.add_argument("--curves", type=Path, nargs="+", default=None, metavar="RUN_DIR",
+                    help="only plot success against updates for these `facefind train` run folders (to --out)")
     args = ap.parse_args()
+    if args.curves:
+        args.out.mkdir(parents=True, exist_ok=True)
+        plot_curves(args.curves, args.out / "curves.png")
+        return
     out = args.summarize or args.out
     out.mkdir(parents=True, exist_ok=True)
     results = []

@@ -212,8 +212,12 @@ def load(directory: str | Path, learner, config: dict, mutable: frozenset[str] =
                               f"learner's {learner.fingerprint} (another architecture, e.g. dueling on/off)")
     diffs = config_differences(meta["config"], config, mutable)
     if diffs:
+        saved = meta["config"]
+        keep = [f"--set {k}={str(saved[k]).lower() if isinstance(saved[k], bool) else saved[k]}"
+                for k in _differing_keys(saved, config, mutable) if k in saved]
         raise CheckpointError(f"{path}: config differs from the checkpoint's in fields that a resumed run must "
-                              f"keep: {'; '.join(diffs)}")
+                              f"keep: {'; '.join(diffs)}" + (f" (to resume it as it was: {' '.join(keep)})" if keep
+                                                             else ""))
 
     for prefix, net in (("online", learner.online), ("target", learner.target)):
         own = {k[len(prefix) + 1:]: v for k, v in tensors.items() if k.startswith(prefix + "/")}
@@ -257,14 +261,13 @@ def load(directory: str | Path, learner, config: dict, mutable: frozenset[str] =
 
 def config_differences(saved: dict, current: dict, mutable: frozenset[str] = frozenset()) -> list[str]:
     """'field: saved -> current' for each field that differs and is not in `mutable`."""
-    out = []
-    for key in sorted(set(saved) | set(current)):
-        if key in mutable:
-            continue
-        a, b = saved.get(key, "<absent>"), current.get(key, "<absent>")
-        if _jsonable(a) != _jsonable(b):
-            out.append(f"{key}: {a!r} -> {b!r}")
-    return out
+    return [f"{k}: {saved.get(k, '<absent>')!r} -> {current.get(k, '<absent>')!r}"
+            for k in _differing_keys(saved, current, mutable)]
+
+
+def _differing_keys(saved: dict, current: dict, mutable: frozenset[str]) -> list[str]:
+    return [k for k in sorted(set(saved) | set(current)) if k not in mutable
+            and _jsonable(saved.get(k, "<absent>")) != _jsonable(current.get(k, "<absent>"))]
 
 
 def _jsonable(value):

@@ -21,6 +21,7 @@ import torch.nn.functional as F
 
 from .mdp import N_ACTIONS
 from .network import QNetwork, fingerprint
+from .ops.allocator import keep_freed_memory
 from .replay import Batch, ReplayBuffer, SegmentBuilder
 
 
@@ -53,7 +54,11 @@ class DQNConfig:
     total_env_steps: int = 40_000  # [ours] the paper gives no run length; paper level came at 2.5k updates
     learning_starts: int = 2_000  # [ours] replay transitions before the first update (~200 random episodes)
     update_every: int = 1  # [ours] env steps per update: replay steps are nearly free, updates are the cost
-    target_update_period: int = 500  # [paper: a target net] [ours: period] in updates
+    # [paper: a target net] [ours: period] in updates. 250, not 500 (the default until this round): each copy
+    # carries values one more step back from the face, and the 3-4-step paths needed ~4 copies. Measured
+    # (bench/speed_flags.py, fp32): median updates to success 0.9 1000 vs 2000 (ptz, 5 seeds), 2000 vs 5000
+    # (arm, 3 seeds); 100 was no better than 250 (ptz: 2000).
+    target_update_period: int = 250
     eps_start: float = 1.0  # [ours] Mnih 2015
     eps_end: float = 0.05  # [ours] between Mnih's 0.1 and CleanRL's 0.01
     eps_decay_steps: int = 12_000  # [ours] env steps: the first 30% of the run (CleanRL uses 10%-50%)
@@ -66,11 +71,13 @@ class DQNConfig:
     torch_threads: int = 1  # [ours] bench/learner.py: 2 threads win only on an idle 2-core box, collapse 3x when shared
     seed: int = 0  # [ours]
     # --- speed (may change on resume: the same maths, other arithmetic or memory layout) ---
-    # [ours, off] forward and loss under torch.autocast(bfloat16); weights, gradients and Adam stay fp32
-    # (master weights), the output layer, Q-values and the TD target stay fp32. Acting and evaluation stay
-    # fp32. bench/learner.py, AMX CPU, batch 32: 1.47x the fp32 updates per CPU second. Off: on ptz it needed
-    # 3000-5000 updates to success 0.9 where fp32 needs 2000-3000 (docs/performance.md, 3 seeds per rig).
-    bf16: bool = False
+    # [ours] the convolutions under torch.autocast(bfloat16); weights, gradients and Adam stay fp32 (master
+    # weights), and so do FC 256, the output layer, the Q-values, the TD target, acting and evaluation.
+    # None (auto, the default): bf16 where the CPU computes it natively (AVX512-BF16 or AMX), fp32 elsewhere,
+    # GPUs included (unmeasured there; bf16=true asks for it). bench/learner.py, AMX CPU, batch 32: 1.7x the
+    # fp32 updates per CPU second; success at equal updates within fp32's seed spread on both rigs
+    # (docs/performance.md). FC 256 in bf16 made ptz learning ~2x slower in updates, hence fp32 there.
+    bf16: bool | None = None
     channels_last: bool = True  # [ours] NHWC weights: 1.08x updates per CPU second at fp32 (bench/learner.py)
     # [ours, off] torch.compile (inductor) of forward + loss; needs a C compiler. Does not pay here: 1.04x at
     # fp32, 0.97x under bf16, after a 110-150 s compile at the first update (bench/learner.py --compile).
@@ -79,12 +86,16 @@ class DQNConfig:
     # compares the weights after 20 updates) in one pass over memory. bench/learner.py: 1.2x the updates per
     # CPU second at fp32 batch 32, where the ~30 small per-parameter kernels of foreach Adam were ~10 % of a step.
     fused_adam: bool = True
+    # [ours] glibc malloc keeps freed memory for reuse (ops/allocator.py): an update's multi-MB activations
+    # stop costing fresh, page-faulted pages each step. bench/learner.py: 1.10x at fp32 batch 32, 1.17x at
+    # bf16 batch 128. Process-wide and one-way (set by the first learner built with it); false: glibc's defaults.
+    keep_freed_memory: bool = True
 
     # Fields a resumed run may change: its length, its bookkeeping and how fast the arithmetic runs.
     # Changing anything else (the objective, the optimiser, the replay) would make it a different experiment.
     RESUME_MUTABLE = frozenset({"total_env_steps", "eval_every_updates", "checkpoint_every_updates",
                                 "progress_every_steps", "torch_threads", "bf16", "channels_last", "compile",
-                                "fused_adam"})
+                                "fused_adam", "keep_freed_memory"})
 
     def __post_init__(self):
         if self.loss not in ("mse", "huber"):
@@ -141,6 +152,9 @@ class DQNLearner:
     def __init__(self, cfg: DQNConfig, device: str | torch.device = "cpu"):
         self.cfg = cfg
         self.device = resolve_device(device)
+        if cfg.keep_freed_memory:
+            keep_freed_memory()
+        self.bf16 = native_bf16(self.device) if cfg.bf16 is None else cfg.bf16  # what runs: auto resolved
         layout = torch.channels_last if cfg.channels_last else torch.contiguous_format
         self.online = QNetwork(cfg.n_actions, cfg.dueling).to(self.device, memory_format=layout)
         self.target = copy.deepcopy(self.online).requires_grad_(False)
@@ -190,7 +204,7 @@ class DQNLearner:
 
     def _forward_loss_eager(self, obs, actions, rewards, next_obs, discount, is_weights):
         """(loss, Q(s, .), TD errors), all fp32: under bf16 only the network passes run in bfloat16."""
-        with torch.autocast(self.device.type, torch.bfloat16, enabled=self.cfg.bf16):
+        with torch.autocast(self.device.type, torch.bfloat16, enabled=self.bf16):
             with torch.no_grad():
                 q_next_all = self.target(next_obs).float()
                 if self.cfg.double_dqn:
@@ -222,6 +236,17 @@ class DQNLearner:
 
 
 DEVICES = ("cpu", "cuda", "mps")
+
+
+def native_bf16(device: torch.device) -> bool:
+    """Whether DQNConfig.bf16=None (auto) picks bf16 here: a CPU with AVX512-BF16 or AMX, where it was measured
+    to pay. Without them oneDNN emulates bf16, slower than fp32; GPUs were not measured."""
+    if device.type != "cpu":
+        return False
+    try:
+        return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
+    except AttributeError:  # a torch without these probes
+        return False
 
 
 class DeviceUnavailable(ValueError):

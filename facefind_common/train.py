@@ -38,9 +38,10 @@ def parse_overrides(pairs: list[str]) -> dict:
             raise ValueError(f"--set: unknown DQNConfig field {k!r}; fields: {', '.join(sorted(types))}")
         t = str(types[k])
         if "bool" in t:
-            if v.lower() not in ("true", "false", "1", "0"):
-                raise ValueError(f"--set {k}: expected true/false, got {v!r}")
-            out[k] = v.lower() in ("true", "1")
+            auto = "None" in t  # bool | None: none / auto picks by the machine (bf16)
+            if v.lower() not in ("true", "false", "1", "0") + (("auto", "none") if auto else ()):
+                raise ValueError(f"--set {k}: expected true/false{'/auto' if auto else ''}, got {v!r}")
+            out[k] = None if v.lower() in ("auto", "none") else v.lower() in ("true", "1")
         elif "int" in t and "float" not in t:
             try:
                 out[k] = int(float(v))
@@ -173,7 +174,7 @@ def run(args) -> int:
     from tqdm import tqdm
 
     from .capture import format_persons, parse_persons
-    from .dqn import DeviceUnavailable, resolve_device, train
+    from .dqn import DeviceUnavailable, native_bf16, resolve_device, train
     from .envs import make_replay_env, make_sim_env
 
     try:  # before any capture is rendered: a missing GPU is a usage error (exit 2)
@@ -207,7 +208,10 @@ def run(args) -> int:
                     "init": getattr(args, "init", None),
                     "randomise": getattr(args, "randomise", None) and args.randomise.to_dict()}
     run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "config.json").write_text(json.dumps({"dqn": cfg.to_dict(), "env": env_desc}, indent=2))
+    # "precision": what bf16=None (auto) resolved to on this machine, as the run's numbers depend on it
+    precision = "bf16" if (native_bf16(device) if cfg.bf16 is None else cfg.bf16) else "fp32"
+    (run_dir / "config.json").write_text(json.dumps({"dqn": cfg.to_dict(), "env": env_desc,
+                                                     "precision": precision}, indent=2))
 
     persons = tuple(env_desc["persons"])
     eval_persons = tuple(env_desc["eval_persons"]) if env_desc["eval_persons"] else None

@@ -118,7 +118,8 @@ def test_other_architecture_is_refused(tmp_path):
 def test_incompatible_config_is_refused_but_bookkeeping_may_change(tmp_path):
     ckpt.save(tmp_path, trained_learner(CFG, steps=1), CFG.to_dict(), {"env_steps": 5}, np.random.default_rng())
     changed = DQNConfig(target_update_period=2, gamma=0.99, n_step=3)
-    with pytest.raises(ckpt.CheckpointError, match=r"gamma: 0\.9 -> 0\.99.*n_step: 1 -> 3"):
+    with pytest.raises(ckpt.CheckpointError, match=r"gamma: 0\.9 -> 0\.99.*n_step: 1 -> 3.*"
+                       r"to resume it as it was: --set gamma=0\.9 --set n_step=1\)"):
         ckpt.load(tmp_path, DQNLearner(changed), changed.to_dict(), DQNConfig.RESUME_MUTABLE)
     longer = DQNConfig(target_update_period=2, total_env_steps=10**6, eval_every_updates=7)
     assert ckpt.load(tmp_path, DQNLearner(longer), longer.to_dict(), DQNConfig.RESUME_MUTABLE) == {"env_steps": 5}

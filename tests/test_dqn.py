@@ -18,6 +18,7 @@ from facefind_common.dqn import (
     make_replay,
     train,
 )
+from facefind_common.network import conv1_by_patches
 from facefind_common.replay import Batch, Segment
 
 GAMMA = 0.9
@@ -26,7 +27,8 @@ TARGET_ROW = torch.tensor([0.1, 0.5, -0.2, 0.0, 0.0, 0.0, 0.0, 0.3])  # Q_target
 
 def learner_with_constant_target(**cfg) -> DQNLearner:
     torch.manual_seed(0)
-    learner = DQNLearner(DQNConfig(gamma=GAMMA, target_update_period=10_000, max_grad_norm=None, **cfg))
+    # fp32: these tests check the TD arithmetic to 1e-5 against fp32 acting (q_values)
+    learner = DQNLearner(DQNConfig(gamma=GAMMA, target_update_period=10_000, max_grad_norm=None, bf16=False, **cfg))
     with torch.no_grad():  # last layer: zero weights, bias = the row -> the same Q-values for every state
         learner.target.head[-1].weight.zero_()
         learner.target.head[-1].bias.copy_(TARGET_ROW)
@@ -297,16 +299,16 @@ def test_bf16_update_changes_weights_and_keeps_fp32_master_weights():
     np.testing.assert_allclose(bf16.q_values(batch.obs), twin.q_values(batch.obs), rtol=1e-5, atol=1e-6)
 
 
-def test_bf16_keeps_the_output_layer_in_fp32():
+def test_bf16_runs_the_convolutions_and_keeps_the_fully_connected_layers_in_fp32():
     torch.manual_seed(0)
     net = DQNLearner(DQNConfig()).online
     obs = torch.from_numpy(hand_batch().obs)
     with torch.autocast("cpu", torch.bfloat16):
         q = net(obs)
-        hidden = net.head[:-1](net.features(obs.reshape(-1, 1, 84, 84).float() / 255))
-    assert hidden.dtype == torch.bfloat16 and q.dtype == torch.float32
-    # the Q-values are the fp32 output layer applied to the bf16 hidden features, not rounded to bf16
-    torch.testing.assert_close(q, net.head[-1](hidden.float()), rtol=1e-6, atol=1e-7)
+        features = net.features[1:](conv1_by_patches(net.features[0], obs.reshape(-1, 1, 84, 84)))
+    assert features.dtype == torch.bfloat16 and q.dtype == torch.float32
+    # the Q-values are the fp32 FC 256 and output layer applied to the bf16 conv features, nothing rounded after
+    torch.testing.assert_close(q, net.head(features.float()), rtol=1e-6, atol=1e-7)
 
 
 def test_channels_last_flag_changes_the_layout_not_the_values():
@@ -433,3 +435,20 @@ def test_an_unavailable_device_is_refused_with_exit_2(capsys):
     assert missing in capsys.readouterr().err
     with pytest.raises(DeviceUnavailable):
         DQNLearner(DQNConfig(), missing)
+
+
+def test_bf16_auto_resolves_by_the_machine_and_an_explicit_choice_wins():
+    from facefind_common.dqn import native_bf16
+    from facefind_common.train import parse_overrides
+
+    cpu = torch.device("cpu")
+    assert DQNConfig().bf16 is None
+    assert DQNLearner(DQNConfig()).bf16 == native_bf16(cpu)
+    assert DQNLearner(DQNConfig(bf16=False)).bf16 is False and DQNLearner(DQNConfig(bf16=True)).bf16 is True
+    assert native_bf16(torch.device("cuda")) is False  # unmeasured on GPUs: auto stays fp32 there
+    assert parse_overrides(["bf16=auto"]) == {"bf16": None} == parse_overrides(["bf16=none"])
+    assert parse_overrides(["bf16=true", "fused_adam=false"]) == {"bf16": True, "fused_adam": False}
+    with pytest.raises(ValueError, match="expected true/false/auto"):
+        parse_overrides(["bf16=maybe"])
+    with pytest.raises(ValueError, match="expected true/false, got 'auto'"):  # a plain bool has no auto
+        parse_overrides(["double_dqn=auto"])

@@ -74,7 +74,13 @@ def test_train_evaluates_on_the_other_variant_and_records_it(two_variant_capture
                      eval_dataset=None, augment=AugmentConfig(brightness=10), init=None, randomise=None,
                      until_success=None)
     assert train.run(args) == 0
-    env_desc = json.loads((tmp_path / "run" / "config.json").read_text())["env"]
+    config = json.loads((tmp_path / "run" / "config.json").read_text())
+    env_desc = config["env"]
+    from facefind_common.dqn import native_bf16
+
+    # bf16=auto (the default) is stored as null; what it resolved to on this machine is recorded beside it
+    assert config["dqn"]["bf16"] is None
+    assert config["precision"] == ("bf16" if native_bf16(torch.device("cpu")) else "fp32")
     assert (env_desc["variants"], env_desc["eval_variants"], env_desc["augment"]["brightness"]) == ([0], [1], 10)
     from facefind_common.report import merge, read_file
 

@@ -1,7 +1,7 @@
 import pytest
 import torch
 
-from facefind_common.network import QNetwork, fingerprint
+from facefind_common.network import QNetwork, conv1_by_patches, fingerprint, frames_nchw
 
 
 def conv_params(c_in, c_out, k):
@@ -76,3 +76,33 @@ def test_fingerprint_depends_on_architecture_not_on_values():
     assert QNetwork(dueling=True).fingerprint() != a.fingerprint()
     assert QNetwork(n_actions=4).fingerprint() != a.fingerprint()
     assert a.to(memory_format=torch.channels_last).fingerprint() == b.fingerprint()
+
+
+@pytest.mark.parametrize("shape", [(6, 1, 84, 84), (6, 84, 84), (6, 84, 84, 1)])
+def test_bf16_conv1_by_patches_is_the_convolution(shape):
+    """Under bf16 conv 1 runs as a matmul over gathered 8x8 patches: the same values and weight gradients as
+    the convolution, to bfloat16's rounding (a wrong patch index would be off by the activations' scale)."""
+    torch.manual_seed(0)
+    conv = torch.nn.Conv2d(1, 32, kernel_size=8, stride=4)
+    frames = torch.randint(0, 256, shape, dtype=torch.uint8)
+    ref = torch.nn.functional.conv2d(frames.reshape(6, 1, 84, 84).float() / 255, conv.weight, conv.bias, stride=4)
+    ref.square().sum().backward()
+    ref_grad, conv.weight.grad = conv.weight.grad.clone(), None
+    with torch.autocast("cpu", torch.bfloat16):
+        got = conv1_by_patches(conv, frames_nchw(frames))
+    assert got.shape == (6, 32, 20, 20) and got.dtype == torch.bfloat16
+    assert got.is_contiguous(memory_format=torch.channels_last)
+    scale = ref.abs().max()
+    assert (got.float() - ref.detach()).abs().max() < 0.01 * scale
+    got.float().square().sum().backward()
+    assert (conv.weight.grad - ref_grad).abs().max() < 0.02 * ref_grad.abs().max()
+
+
+def test_bf16_q_values_follow_the_fp32_ones():
+    net = QNetwork()
+    x = torch.randint(0, 256, (8, 84, 84), dtype=torch.uint8)
+    q32 = net(x)
+    with torch.autocast("cpu", torch.bfloat16):
+        q16 = net(x)
+    assert q16.dtype == torch.float32  # the output layer stays fp32
+    torch.testing.assert_close(q16, q32, rtol=0.02, atol=0.02 * q32.abs().max().item())

@@ -77,6 +77,8 @@ class Learner:
         torch.manual_seed(cfg.dqn.seed)
         self.rng = np.random.default_rng(cfg.dqn.seed)
         self.dqn = DQNLearner(cfg.dqn, cfg.device)
+        print(f"learner: {'bf16' if self.dqn.bf16 else 'fp32'} update on {self.dqn.device}"
+              f"{' (bf16=auto)' if cfg.dqn.bf16 is None else ''}", flush=True)
         self.replay = make_replay(cfg.dqn)
         self.counters = {"env_steps": 0, "episodes": 0, "incarnation": 0}
         ckpt_dir = cfg.run_dir / "checkpoint"
