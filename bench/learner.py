@@ -140,22 +140,19 @@ def matmul_peak(dtype: torch.dtype, device: str = "cpu", n: int = 2048, seconds:
 def speed_flags(args) -> dict[str, dict]:
     """name -> DQNConfig overrides. batch 128 every 4 env steps keeps 32 samples per
     env step (the replay ratio) with a quarter of the updates. The first row is the baseline of "x today":
-    fp32 with foreach Adam and glibc's malloc defaults, the default before issue 15 (its 42 updates/s).
-    Rows with keep_freed_memory=false are timed first, before any learner sets the process-wide malloc options."""
+    fp32 with foreach Adam, the default before issue 15 (its 42 updates/s)."""
     flags = {
-        "fp32 foreach Adam, glibc malloc [issue]": {"fused_adam": False, "keep_freed_memory": False, "bf16": False},
-        "fp32 fused Adam, glibc malloc": {"keep_freed_memory": False, "bf16": False},
-        "fp32 fused, keep freed memory": {"bf16": False},
-        "fp32 contiguous (no channels_last)": {"bf16": False, "channels_last": False},
-        "default (bf16=auto)": {},
+        "fp32 foreach Adam [issue baseline]": {"fused_adam": False},
+        "fp32 [default: fused Adam]": {},
+        "fp32 contiguous (no channels_last)": {"channels_last": False},
         "bf16 (conv 1 by patches; FC fp32)": {"bf16": True},
-        "fp32 batch 128 / 4 steps": {"bf16": False, "batch_size": 128, "update_every": 4},
+        "fp32 batch 128 / 4 steps": {"batch_size": 128, "update_every": 4},
         "bf16 batch 64 / 2 steps": {"bf16": True, "batch_size": 64, "update_every": 2},
         "bf16 batch 128 / 4 steps": {"bf16": True, "batch_size": 128, "update_every": 4},
         "bf16 batch 256 / 8 steps": {"bf16": True, "batch_size": 256, "update_every": 8},
     }
     if args.compile:
-        flags["compile fp32"] = {"compile": True, "bf16": False}
+        flags["compile fp32"] = {"compile": True}
         flags["compile bf16"] = {"compile": True, "bf16": True}
         flags["compile bf16 batch 128 / 4"] = {"compile": True, "bf16": True, "batch_size": 128,
                                                 "update_every": 4}
@@ -163,13 +160,7 @@ def speed_flags(args) -> dict[str, dict]:
 
 
 def time_flags(flags, base: DQNConfig, replay, rng, chunk_s: float, reps: int) -> dict:
-    """{name: (cfg, {"full": (wall, cpu), "raw": (wall, cpu)}, compile_s)} per update, interleaved chunks;
-    the glibc-default rows as a first group (keep_freed_memory cannot be undone in a process)."""
-    glibc = {k: v for k, v in flags.items() if v.get("keep_freed_memory") is False}
-    if glibc and len(glibc) < len(flags):
-        rest = {k: v for k, v in flags.items() if k not in glibc}
-        first = time_flags(glibc, base, replay, rng, chunk_s, reps)
-        return {**first, **time_flags(rest, base, replay, rng, chunk_s, reps)}
+    """{name: (cfg, {"full": (wall, cpu), "raw": (wall, cpu)}, compile_s)} per update, interleaved chunks."""
     fns, cfgs, compile_s = {}, {}, {}
     for name, over in flags.items():
         cfg = dataclasses.replace(base, **over)
@@ -210,15 +201,15 @@ def print_flag_table(threads: int, results: dict, peaks: dict) -> None:
     base_cfg, base_t, _ = next(iter(results.values()))
     base_sps = base_cfg.batch_size / base_t["full"][1]
     p32, p16 = peaks["fp32"][1], peaks["bf16"][1]
-    print(f"{'threads':>7}  {'flag':<34} {'upd/s':>7} {'upd/s':>7} {'(c)':>5} {'samples/s':>9} {'GFLOP/s':>8} "
+    print(f"{'threads':>7}  {'flag':<40} {'upd/s':>7} {'upd/s':>7} {'(c)':>5} {'samples/s':>9} {'GFLOP/s':>8} "
           f"{'%fp32':>6} {'%bf16':>6} {'x today':>7}  {'first call':>10}")
-    print(f"{'':>7}  {'':<34} {'wall':>7} {'CPU':>7} {'a/b':>5} {'CPU':>9} {'CPU':>8} {'peak':>6} {'peak':>6} "
+    print(f"{'':>7}  {'':<40} {'wall':>7} {'CPU':>7} {'a/b':>5} {'CPU':>9} {'CPU':>8} {'peak':>6} {'peak':>6} "
           f"{'(CPU)':>7}")
     for name, (cfg, t, first) in results.items():
         (fw, fc), (_rw, rc) = t["full"], t["raw"]
         gflops = update_flops(cfg) / fc / 1e9
         sps = cfg.batch_size / fc
-        print(f"{threads:>7}  {name:<34} {1 / fw:7.1f} {1 / fc:7.1f} {rc / fc:5.2f} {sps:9.0f} {gflops:8.1f} "
+        print(f"{threads:>7}  {name:<40} {1 / fw:7.1f} {1 / fc:7.1f} {rc / fc:5.2f} {sps:9.0f} {gflops:8.1f} "
               f"{100 * gflops / p32:5.0f}% {100 * gflops / p16:5.0f}% {sps / base_sps:7.2f}  {first:9.2f}s")
 
 

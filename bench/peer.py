@@ -11,7 +11,7 @@ The same experiment on both sides:
 - network: the paper's (conv 32 8x8 s4, 64 4x4 s2, 64 3x3 s1, FC 256, FC 8): SB3's NatureCNN with
   features_dim=256 and net_arch=[] is exactly that; frames scaled by 1/255 inside on both sides;
 - DQNConfig's defaults on both: Adam lr 2.5e-4 eps 1.5e-4, batch 32, one update per env step after 2000,
-  gamma 0.9, target copied every 250 updates, replay 50k, epsilon 1 -> 0.05 over 12k env steps, gradient
+  gamma 0.9, target copied every 500 updates, replay 50k, epsilon 1 -> 0.05 over 12k env steps, gradient
   norm clipped at 10, squared TD error: SB3's Huber loss is swapped for the mean squared error
   (`--sb3-loss huber` keeps SB3's own and sets facefind's loss=huber instead);
 - truncation at 20 steps bootstraps on both (SB3: handle_timeout_termination).
@@ -19,9 +19,7 @@ Optional dependency: `.venv/bin/pip install stable-baselines3` (the `bench` extr
 
     .venv/bin/python bench/peer.py --seeds 0            # both sides, seed 0 (~5-10 min on a shared box)
     .venv/bin/python bench/peer.py --seeds 0 1 --out runs/peer
-    # facefind's arithmetic is its own default (bf16=auto: bf16 convolutions on an AMX / AVX512-BF16 CPU;
-    # SB3 has no counterpart); --facefind-set bf16=false compares fp32 with fp32. The batch flags go to both
-    # sides with --set:
+    # facefind's speed flags (bf16 has no SB3 counterpart; the batch flags go to both sides with --set):
     .venv/bin/python bench/peer.py --seeds 0 --facefind-set bf16=true \
         --set batch_size=256 --set update_every=8 --set target_update_period=62 --set lr=7e-4
 

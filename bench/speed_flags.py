@@ -33,7 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 # name -> --set overrides. batch 128 every 4 env steps keeps 32 samples per env step (replay ratio 32) with a
 # quarter of the updates; the target period keeps its 500 env steps; lr by the linear scaling rule (4x).
 FLAGS: dict[str, list[str]] = {
-    "default": [],  # today's DQNConfig: bf16=auto (bf16 on this AMX CPU), target copied every 250 updates
+    "default": [],  # today's DQNConfig (fp32, target copied every 500 updates)
     "fp32": ["bf16=false"],
     "bf16": ["bf16=true"],
     "bf16-b128": ["bf16=true", "batch_size=128", "update_every=4", "target_update_period=125", "lr=1e-3"],
@@ -165,13 +165,19 @@ def plot_curves(run_dirs: list[Path], path: Path) -> None:
 
     rigs = sorted({json.loads((d / "config.json").read_text())["env"]["rig"] for d in run_dirs})
     fig, axes = plt.subplots(1, len(rigs), figsize=(6 * len(rigs), 3.6), squeeze=False)
+    # one colour per setting (the folder name without its -sN seed suffix), one line style per seed
+    settings = list(dict.fromkeys(d.name.rsplit("-s", 1)[0] for d in run_dirs))
     for d in run_dirs:
+        setting, _, seed = d.name.rpartition("-s")
+        if not seed.isdigit():
+            setting, seed = d.name, "0"
         cfg = json.loads((d / "config.json").read_text())
         rows = [json.loads(x) for x in (d / "metrics.jsonl").read_text().splitlines() if x.strip()]
         evals = [r for r in rows if r.get("kind") == "eval"]
         ax = axes[0][rigs.index(cfg["env"]["rig"])]
         ax.plot([e.get("updates", e.get("iteration")) for e in evals], [e["success_rate"] for e in evals],
-                marker="o", label=d.name)
+                marker="o", ms=3, color=f"C{settings.index(setting)}", ls=("-", "--", ":", "-.")[int(seed) % 4],
+                label=d.name)
     for ax, rig in zip(axes[0], rigs, strict=True):
         ax.set_title(f"{rig}: success on 100 held-out starts", fontsize=9)
         ax.set_xlabel("updates")

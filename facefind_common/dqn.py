@@ -21,7 +21,6 @@ import torch.nn.functional as F
 
 from .mdp import N_ACTIONS
 from .network import QNetwork, fingerprint
-from .ops.allocator import keep_freed_memory
 from .replay import Batch, ReplayBuffer, SegmentBuilder
 
 
@@ -54,11 +53,12 @@ class DQNConfig:
     total_env_steps: int = 40_000  # [ours] the paper gives no run length; paper level came at 2.5k updates
     learning_starts: int = 2_000  # [ours] replay transitions before the first update (~200 random episodes)
     update_every: int = 1  # [ours] env steps per update: replay steps are nearly free, updates are the cost
-    # [paper: a target net] [ours: period] in updates. 250, not 500 (the default until this round): each copy
-    # carries values one more step back from the face, and the 3-4-step paths needed ~4 copies. Measured
-    # (bench/speed_flags.py, fp32): median updates to success 0.9 1000 vs 2000 (ptz, 5 seeds), 2000 vs 5000
-    # (arm, 3 seeds); 100 was no better than 250 (ptz: 2000).
-    target_update_period: int = 250
+    # [paper: a target net] [ours: period] in updates. 250 reaches success 0.9 in half the updates (each copy
+    # carries values one more step back from the face; bench/speed_flags.py, fp32: median 1000 vs 2000 on
+    # ptz, 5 seeds; 2000 vs 5000 on arm, 3 seeds) but holds it worse later on arm (mean success over updates
+    # 3000-10000, per seed: 0.65-0.76 against 0.77-0.86; docs/performance.md), so 500 stays; 250 is the
+    # opt-in for a fast first success.
+    target_update_period: int = 500
     eps_start: float = 1.0  # [ours] Mnih 2015
     eps_end: float = 0.05  # [ours] between Mnih's 0.1 and CleanRL's 0.01
     eps_decay_steps: int = 12_000  # [ours] env steps: the first 30% of the run (CleanRL uses 10%-50%)
@@ -71,13 +71,14 @@ class DQNConfig:
     torch_threads: int = 1  # [ours] bench/learner.py: 2 threads win only on an idle 2-core box, collapse 3x when shared
     seed: int = 0  # [ours]
     # --- speed (may change on resume: the same maths, other arithmetic or memory layout) ---
-    # [ours] the convolutions under torch.autocast(bfloat16); weights, gradients and Adam stay fp32 (master
-    # weights), and so do FC 256, the output layer, the Q-values, the TD target, acting and evaluation.
-    # None (auto, the default): bf16 where the CPU computes it natively (AVX512-BF16 or AMX), fp32 elsewhere,
-    # GPUs included (unmeasured there; bf16=true asks for it). bench/learner.py, AMX CPU, batch 32: 1.7x the
-    # fp32 updates per CPU second; success at equal updates within fp32's seed spread on both rigs
-    # (docs/performance.md). FC 256 in bf16 made ptz learning ~2x slower in updates, hence fp32 there.
-    bf16: bool | None = None
+    # [ours, off] the convolutions under torch.autocast(bfloat16); weights, gradients and Adam stay fp32
+    # (master weights), and so do FC 256, the output layer, the Q-values, the TD target, acting and
+    # evaluation. None (auto): bf16 where the CPU computes it natively (AVX512-BF16 or AMX), else fp32 (GPUs
+    # included: unmeasured). bench/learner.py, AMX CPU, batch 32: ~2x the fp32 updates per CPU second, and
+    # success up to 2000 updates within fp32's seed spread on both rigs; off by default because later in
+    # the run it held success worse on arm (updates 5000-8000, 3 seeds; docs/performance.md). FC 256 in bf16
+    # made ptz learning ~2x slower in updates, hence fp32 there.
+    bf16: bool | None = False
     channels_last: bool = True  # [ours] NHWC weights: 1.08x updates per CPU second at fp32 (bench/learner.py)
     # [ours, off] torch.compile (inductor) of forward + loss; needs a C compiler. Does not pay here: 1.04x at
     # fp32, 0.97x under bf16, after a 110-150 s compile at the first update (bench/learner.py --compile).
@@ -86,16 +87,12 @@ class DQNConfig:
     # compares the weights after 20 updates) in one pass over memory. bench/learner.py: 1.2x the updates per
     # CPU second at fp32 batch 32, where the ~30 small per-parameter kernels of foreach Adam were ~10 % of a step.
     fused_adam: bool = True
-    # [ours] glibc malloc keeps freed memory for reuse (ops/allocator.py): an update's multi-MB activations
-    # stop costing fresh, page-faulted pages each step. bench/learner.py: 1.10x at fp32 batch 32, 1.17x at
-    # bf16 batch 128. Process-wide and one-way (set by the first learner built with it); false: glibc's defaults.
-    keep_freed_memory: bool = True
 
     # Fields a resumed run may change: its length, its bookkeeping and how fast the arithmetic runs.
     # Changing anything else (the objective, the optimiser, the replay) would make it a different experiment.
     RESUME_MUTABLE = frozenset({"total_env_steps", "eval_every_updates", "checkpoint_every_updates",
                                 "progress_every_steps", "torch_threads", "bf16", "channels_last", "compile",
-                                "fused_adam", "keep_freed_memory"})
+                                "fused_adam"})
 
     def __post_init__(self):
         if self.loss not in ("mse", "huber"):
@@ -152,8 +149,6 @@ class DQNLearner:
     def __init__(self, cfg: DQNConfig, device: str | torch.device = "cpu"):
         self.cfg = cfg
         self.device = resolve_device(device)
-        if cfg.keep_freed_memory:
-            keep_freed_memory()
         self.bf16 = native_bf16(self.device) if cfg.bf16 is None else cfg.bf16  # what runs: auto resolved
         layout = torch.channels_last if cfg.channels_last else torch.contiguous_format
         self.online = QNetwork(cfg.n_actions, cfg.dueling).to(self.device, memory_format=layout)

@@ -442,8 +442,8 @@ def test_bf16_auto_resolves_by_the_machine_and_an_explicit_choice_wins():
     from facefind_common.train import parse_overrides
 
     cpu = torch.device("cpu")
-    assert DQNConfig().bf16 is None
-    assert DQNLearner(DQNConfig()).bf16 == native_bf16(cpu)
+    assert DQNConfig().bf16 is False and DQNLearner(DQNConfig()).bf16 is False
+    assert DQNLearner(DQNConfig(bf16=None)).bf16 == native_bf16(cpu)
     assert DQNLearner(DQNConfig(bf16=False)).bf16 is False and DQNLearner(DQNConfig(bf16=True)).bf16 is True
     assert native_bf16(torch.device("cuda")) is False  # unmeasured on GPUs: auto stays fp32 there
     assert parse_overrides(["bf16=auto"]) == {"bf16": None} == parse_overrides(["bf16=none"])

@@ -68,7 +68,7 @@ def test_up_passes_eval_variant_to_the_evaluator_which_labels_its_results(two_va
 def test_train_evaluates_on_the_other_variant_and_records_it(two_variant_capture, tmp_path):
     from facefind_common import train
 
-    args = Namespace(set=["learning_starts=60", "eval_every_updates=100", "progress_every_steps=100"],
+    args = Namespace(set=["learning_starts=60", "eval_every_updates=100", "progress_every_steps=100", "bf16=auto"],
                      total_env_steps=160, resume=None, run_dir=tmp_path / "run", persons="0", eval_persons=None,
                      env="replay", rig="ptz", dataset=two_variant_capture, variants="0", eval_variant="1",
                      eval_dataset=None, augment=AugmentConfig(brightness=10), init=None, randomise=None,
@@ -78,7 +78,7 @@ def test_train_evaluates_on_the_other_variant_and_records_it(two_variant_capture
     env_desc = config["env"]
     from facefind_common.dqn import native_bf16
 
-    # bf16=auto (the default) is stored as null; what it resolved to on this machine is recorded beside it
+    # bf16=auto is stored as null; what it resolved to on this machine is recorded beside it
     assert config["dqn"]["bf16"] is None
     assert config["precision"] == ("bf16" if native_bf16(torch.device("cpu")) else "fp32")
     assert (env_desc["variants"], env_desc["eval_variants"], env_desc["augment"]["brightness"]) == ([0], [1], 10)
