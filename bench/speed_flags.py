@@ -34,7 +34,7 @@ ROOT = Path(__file__).resolve().parents[1]
 # quarter of the updates; the target period keeps its 500 env steps; lr by the linear scaling rule (4x).
 FLAGS: dict[str, list[str]] = {
     "default": [],  # today's DQNConfig (fp32, target copied every 500 updates)
-    "fp32": ["bf16=false"],
+    "fp32": ["bf16=false"],  # the default, named by its arithmetic
     "bf16": ["bf16=true"],
     "bf16-b128": ["bf16=true", "batch_size=128", "update_every=4", "target_update_period=125", "lr=1e-3"],
     "bf16-b128-lr5e-4": ["bf16=true", "batch_size=128", "update_every=4", "target_update_period=125",
@@ -42,10 +42,10 @@ FLAGS: dict[str, list[str]] = {
     # batch 256 every 8 env steps: lr by the square-root rule (Adam; the linear 4x at batch 128 was unsteady)
     "bf16-b256": ["bf16=true", "batch_size=256", "update_every=8", "target_update_period=62", "lr=7e-4"],
     "fp32-b128": ["bf16=false", "batch_size=128", "update_every=4", "target_update_period=125", "lr=1e-3"],
-    # a shorter target period: the target is copied every 100 / 250 updates (not 500); the same maths otherwise
+    # -tN: the target copied every N updates (the default 500); bf16-t250 is the fast-first-success opt-in
     "fp32-t100": ["bf16=false", "target_update_period=100"],
     "fp32-t250": ["bf16=false", "target_update_period=250"],
-    "fp32-t500": ["bf16=false", "target_update_period=500"],  # the defaults before this round
+    "fp32-t500": ["bf16=false", "target_update_period=500"],
     "bf16-t250": ["bf16=true", "target_update_period=250"],
     "bf16-b128-t62": ["bf16=true", "batch_size=128", "update_every=4", "target_update_period=62", "lr=5e-4"],
     "bf16-b256-t31": ["bf16=true", "batch_size=256", "update_every=8", "target_update_period=31", "lr=7e-4"],

@@ -213,11 +213,11 @@ def load(directory: str | Path, learner, config: dict, mutable: frozenset[str] =
     diffs = config_differences(meta["config"], config, mutable)
     if diffs:
         saved = meta["config"]
-        keep = [f"--set {k}={str(saved[k]).lower() if isinstance(saved[k], bool) else saved[k]}"
-                for k in _differing_keys(saved, config, mutable) if k in saved]
+        resume = " ".join(f"--set {k}={str(saved[k]).lower() if isinstance(saved[k], bool) else saved[k]}"
+                          for k in _differing_keys(saved, config, mutable) if k in saved)
+        hint = f" (to resume it as it was: {resume})" if resume else ""
         raise CheckpointError(f"{path}: config differs from the checkpoint's in fields that a resumed run must "
-                              f"keep: {'; '.join(diffs)}" + (f" (to resume it as it was: {' '.join(keep)})" if keep
-                                                             else ""))
+                              f"keep: {'; '.join(diffs)}{hint}")
 
     for prefix, net in (("online", learner.online), ("target", learner.target)):
         own = {k[len(prefix) + 1:]: v for k, v in tensors.items() if k.startswith(prefix + "/")}

@@ -74,7 +74,7 @@ class DQNConfig:
     # [ours, off] the convolutions under torch.autocast(bfloat16); weights, gradients and Adam stay fp32
     # (master weights), and so do FC 256, the output layer, the Q-values, the TD target, acting and
     # evaluation. None (auto): bf16 where the CPU computes it natively (AVX512-BF16 or AMX), else fp32 (GPUs
-    # included: unmeasured). bench/learner.py, AMX CPU, batch 32: ~2x the fp32 updates per CPU second, and
+    # included: unmeasured). bench/learner.py, AMX CPU, batch 32: 1.8x the fp32 updates per CPU second, and
     # success up to 2000 updates within fp32's seed spread on both rigs; off by default because later in
     # the run it held success worse on arm (updates 5000-8000, 3 seeds; docs/performance.md). FC 256 in bf16
     # made ptz learning ~2x slower in updates, hence fp32 there.

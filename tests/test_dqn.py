@@ -27,8 +27,7 @@ TARGET_ROW = torch.tensor([0.1, 0.5, -0.2, 0.0, 0.0, 0.0, 0.0, 0.3])  # Q_target
 
 def learner_with_constant_target(**cfg) -> DQNLearner:
     torch.manual_seed(0)
-    # fp32: these tests check the TD arithmetic to 1e-5 against fp32 acting (q_values)
-    learner = DQNLearner(DQNConfig(gamma=GAMMA, target_update_period=10_000, max_grad_norm=None, bf16=False, **cfg))
+    learner = DQNLearner(DQNConfig(gamma=GAMMA, target_update_period=10_000, max_grad_norm=None, **cfg))
     with torch.no_grad():  # last layer: zero weights, bias = the row -> the same Q-values for every state
         learner.target.head[-1].weight.zero_()
         learner.target.head[-1].bias.copy_(TARGET_ROW)
