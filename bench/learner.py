@@ -141,20 +141,22 @@ def speed_flags(args) -> dict[str, dict]:
     """name -> DQNConfig overrides. batch 128 every 4 env steps keeps 32 samples per
     env step (the replay ratio) with a quarter of the updates. The first row is the baseline of "x today":
     fp32 with foreach Adam, the default before issue 15 (its 42 updates/s)."""
+    plain = {"double_dqn": False}  # the paper's DQN target: 4 forward passes' worth per update
     flags = {
-        "fp32 foreach Adam [issue baseline]": {"fused_adam": False},
-        "fp32 [default: fused Adam]": {},
-        "fp32 contiguous (no channels_last)": {"channels_last": False},
-        "bf16 (conv 1 by patches; FC fp32)": {"bf16": True},
-        "fp32 batch 128 / 4 steps": {"batch_size": 128, "update_every": 4},
-        "bf16 batch 64 / 2 steps": {"bf16": True, "batch_size": 64, "update_every": 2},
-        "bf16 batch 128 / 4 steps": {"bf16": True, "batch_size": 128, "update_every": 4},
-        "bf16 batch 256 / 8 steps": {"bf16": True, "batch_size": 256, "update_every": 8},
+        "fp32 foreach Adam [issue baseline]": {**plain, "bf16": False, "fused_adam": False},
+        "fp32 fused Adam": {**plain, "bf16": False},
+        "fp32 contiguous (no channels_last)": {**plain, "bf16": False, "channels_last": False},
+        "bf16 (conv 1 by patches; FC fp32)": {**plain, "bf16": True},
+        "default: double DQN, bf16=auto": {},
+        "fp32 batch 128 / 4 steps": {**plain, "bf16": False, "batch_size": 128, "update_every": 4},
+        "bf16 batch 64 / 2 steps": {**plain, "bf16": True, "batch_size": 64, "update_every": 2},
+        "bf16 batch 128 / 4 steps": {**plain, "bf16": True, "batch_size": 128, "update_every": 4},
+        "bf16 batch 256 / 8 steps": {**plain, "bf16": True, "batch_size": 256, "update_every": 8},
     }
     if args.compile:
-        flags["compile fp32"] = {"compile": True}
-        flags["compile bf16"] = {"compile": True, "bf16": True}
-        flags["compile bf16 batch 128 / 4"] = {"compile": True, "bf16": True, "batch_size": 128,
+        flags["compile fp32"] = {**plain, "compile": True, "bf16": False}
+        flags["compile bf16"] = {**plain, "compile": True, "bf16": True}
+        flags["compile bf16 batch 128 / 4"] = {**plain, "compile": True, "bf16": True, "batch_size": 128,
                                                 "update_every": 4}
     return flags
 
@@ -328,8 +330,10 @@ def main() -> None:
             print(f"  cuda {k} ({torch.cuda.get_device_name()}), 8192x8192: {w:9.1f} GFLOP/s")
         torch.backends.cuda.matmul.allow_tf32 = False
     macs = forward_macs(QNetwork())
+    plain = dataclasses.replace(cfg, double_dqn=False)
     print(f"\nnetwork: {macs / 1e6:.2f} M MACs per frame forward; update at batch {cfg.batch_size}: "
-          f"{update_flops(cfg) / 1e9:.3f} GFLOP (fwd s' + fwd s + bwd 2x; 4 forward passes' worth)")
+          f"{update_flops(plain) / 1e9:.3f} GFLOP (fwd s' + fwd s + bwd 2x; 4 forward passes' worth), "
+          f"{update_flops(dataclasses.replace(cfg, double_dqn=True)) / 1e9:.3f} with double DQN's fifth")
 
     t0 = time.perf_counter()
     replay = filled_replay(cfg, rng)

@@ -11,21 +11,24 @@ The same experiment on both sides:
 - network: the paper's (conv 32 8x8 s4, 64 4x4 s2, 64 3x3 s1, FC 256, FC 8): SB3's NatureCNN with
   features_dim=256 and net_arch=[] is exactly that; frames scaled by 1/255 inside on both sides;
 - DQNConfig's defaults on both: Adam lr 2.5e-4 eps 1.5e-4, batch 32, one update per env step after 2000,
-  gamma 0.9, target copied every 500 updates, replay 50k, epsilon 1 -> 0.05 over 12k env steps, gradient
+  gamma 0.9, target copied every 250 updates, replay 50k, epsilon 1 -> 0.05 over 12k env steps, gradient
   norm clipped at 10, squared TD error: SB3's Huber loss is swapped for the mean squared error
   (`--sb3-loss huber` keeps SB3's own and sets facefind's loss=huber instead);
+- not the same: SB3's DQN has no double-DQN target and no bf16, both facefind defaults
+  (`--facefind-set double_dqn=false --facefind-set bf16=false` compares plain fp32 DQN with plain);
 - truncation at 20 steps bootstraps on both (SB3: handle_timeout_termination).
 Optional dependency: `.venv/bin/pip install stable-baselines3` (the `bench` extra in pyproject.toml).
 
     .venv/bin/python bench/peer.py --seeds 0            # both sides, seed 0 (~5-10 min on a shared box)
     .venv/bin/python bench/peer.py --seeds 0 1 --out runs/peer
-    # facefind's speed flags (bf16 has no SB3 counterpart; the batch flags go to both sides with --set):
-    .venv/bin/python bench/peer.py --seeds 0 --facefind-set bf16=true \
+    # the batch flags go to both sides with --set:
+    .venv/bin/python bench/peer.py --seeds 0 \
         --set batch_size=256 --set update_every=8 --set target_update_period=62 --set lr=7e-4
 
 --set KEY=VALUE (DQNConfig fields) changes the experiment on both sides; --facefind-set only facefind's
-arithmetic (bf16, fused_adam, channels_last). Evaluations come every 32,000 samples on both sides (1000
-updates at batch 32, 125 at batch 256), so both are looked at after the same amount of learning.
+(what SB3 has no counterpart for: double_dqn, bf16, fused_adam, channels_last). Evaluations come every
+32,000 samples on both sides (1000 updates at batch 32, 125 at batch 256), so both are looked at after the
+same amount of learning.
 """
 
 from __future__ import annotations
@@ -151,7 +154,7 @@ def main() -> None:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="a DQNConfig override for both sides (the experiment: batch, lr, periods)")
     ap.add_argument("--facefind-set", action="append", default=[], metavar="KEY=VALUE",
-                    help="a DQNConfig override for facefind only (its arithmetic: bf16, fused_adam)")
+                    help="a DQNConfig override for facefind only (double_dqn, bf16, fused_adam: no SB3 counterpart)")
     ap.add_argument("--sb3-only", action="store_true", help=argparse.SUPPRESS)  # the pinned child process
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)

@@ -30,26 +30,31 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 
-# name -> --set overrides. batch 128 every 4 env steps keeps 32 samples per env step (replay ratio 32) with a
-# quarter of the updates; the target period keeps its 500 env steps; lr by the linear scaling rule (4x).
+# name -> --set overrides. Every preset but "default" and "fp32"/"bf16" names the settings it ran with
+# (plain DQN: double_dqn=false), so it means the same whatever today's defaults are. Batch 128 every 4 env
+# steps keeps 32 samples per env step (replay ratio 32) with a quarter of the updates.
+PLAIN = "double_dqn=false"  # the paper's DQN target
 FLAGS: dict[str, list[str]] = {
-    "default": [],  # today's DQNConfig (fp32, target copied every 500 updates)
-    "fp32": ["bf16=false"],  # the default, named by its arithmetic
+    "default": [],  # today's DQNConfig: double DQN, target period 250, bf16=auto
+    "paper-dqn": ["bf16=false", PLAIN, "target_update_period=500"],  # the defaults before issue 15
+    "fp32": ["bf16=false"],
     "bf16": ["bf16=true"],
-    "bf16-b128": ["bf16=true", "batch_size=128", "update_every=4", "target_update_period=125", "lr=1e-3"],
-    "bf16-b128-lr5e-4": ["bf16=true", "batch_size=128", "update_every=4", "target_update_period=125",
+    "bf16-b128": ["bf16=true", PLAIN, "batch_size=128", "update_every=4", "target_update_period=125", "lr=1e-3"],
+    "bf16-b128-lr5e-4": ["bf16=true", PLAIN, "batch_size=128", "update_every=4", "target_update_period=125",
                          "lr=5e-4"],
     # batch 256 every 8 env steps: lr by the square-root rule (Adam; the linear 4x at batch 128 was unsteady)
-    "bf16-b256": ["bf16=true", "batch_size=256", "update_every=8", "target_update_period=62", "lr=7e-4"],
-    "fp32-b128": ["bf16=false", "batch_size=128", "update_every=4", "target_update_period=125", "lr=1e-3"],
-    # -tN: the target copied every N updates (the default 500); bf16-t250 is the fast-first-success opt-in
-    "fp32-t100": ["bf16=false", "target_update_period=100"],
-    "fp32-t250": ["bf16=false", "target_update_period=250"],
-    "fp32-t500": ["bf16=false", "target_update_period=500"],
-    "bf16-t250": ["bf16=true", "target_update_period=250"],
-    "bf16-b128-t62": ["bf16=true", "batch_size=128", "update_every=4", "target_update_period=62", "lr=5e-4"],
-    "bf16-b256-t31": ["bf16=true", "batch_size=256", "update_every=8", "target_update_period=31", "lr=7e-4"],
-    "compile-bf16-b128": ["compile=true", "bf16=true", "batch_size=128", "update_every=4",
+    "bf16-b256": ["bf16=true", PLAIN, "batch_size=256", "update_every=8", "target_update_period=62", "lr=7e-4"],
+    "fp32-b128": ["bf16=false", PLAIN, "batch_size=128", "update_every=4", "target_update_period=125", "lr=1e-3"],
+    # -tN: plain DQN with the target copied every N updates
+    "fp32-t100": ["bf16=false", PLAIN, "target_update_period=100"],
+    "fp32-t250": ["bf16=false", PLAIN, "target_update_period=250"],
+    "fp32-t500": ["bf16=false", PLAIN, "target_update_period=500"],
+    "bf16-t250": ["bf16=true", PLAIN, "target_update_period=250"],
+    "bf16-b128-t62": ["bf16=true", PLAIN, "batch_size=128", "update_every=4", "target_update_period=62",
+                      "lr=5e-4"],
+    "bf16-b256-t31": ["bf16=true", PLAIN, "batch_size=256", "update_every=8", "target_update_period=31",
+                      "lr=7e-4"],
+    "compile-bf16-b128": ["compile=true", "bf16=true", PLAIN, "batch_size=128", "update_every=4",
                           "target_update_period=125", "lr=1e-3"],
 }
 EVAL_SAMPLES = 32_000  # an evaluation every 1000 updates at batch 32
@@ -192,7 +197,7 @@ def plot_curves(run_dirs: list[Path], path: Path) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--rigs", nargs="+", default=["ptz"], choices=["ptz", "arm"])
-    ap.add_argument("--flags", nargs="+", default=["fp32", "bf16", "bf16-b128"], choices=list(FLAGS))
+    ap.add_argument("--flags", nargs="+", default=["paper-dqn", "default"], choices=list(FLAGS))
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--threshold", type=float, default=0.9)
     ap.add_argument("--total-env-steps", type=int, default=None, help="run length bound (default per rig)")

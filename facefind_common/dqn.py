@@ -35,7 +35,11 @@ class DQNConfig:
     # [ours] 0.9: episodes are capped at 20 steps and the BFS optimum is 3-4 steps. Measured: at 0.99 the arm
     # run's mean Q rose to 1.9 (above the best return, 1.0) and greedy success fell to 0 by 7.5k updates.
     gamma: float = 0.9
-    double_dqn: bool = False  # [ours, off] van Hasselt 2016: online net picks a', target net rates it
+    # [ours, on] van Hasselt 2016: the online net picks a', the target net rates it. The paper's plain DQN
+    # target is double_dqn=false. On since issue 15, with the target period 250 and bf16=auto below: together
+    # they reach success 0.9 in half the updates or fewer and hold it better over whole runs on arm
+    # (docs/performance.md); the shipped weights were trained with it.
+    double_dqn: bool = True
     n_step: int = 1  # [ours, off at 1] paper: one-step (s, a, r, s'); Ape-X/Rainbow use 3
     # --- optimiser ---
     lr: float = 2.5e-4  # [ours] Adam at Mnih 2015's 2.5e-4; the paper names no optimiser
@@ -53,12 +57,10 @@ class DQNConfig:
     total_env_steps: int = 40_000  # [ours] the paper gives no run length; paper level came at 2.5k updates
     learning_starts: int = 2_000  # [ours] replay transitions before the first update (~200 random episodes)
     update_every: int = 1  # [ours] env steps per update: replay steps are nearly free, updates are the cost
-    # [paper: a target net] [ours: period] in updates. 250 reaches success 0.9 in half the updates (each copy
-    # carries values one more step back from the face; bench/speed_flags.py, fp32: median 1000 vs 2000 on
-    # ptz, 5 seeds; 2000 vs 5000 on arm, 3 seeds) but holds it worse later on arm (mean success over updates
-    # 3000-10000, per seed: 0.65-0.76 against 0.77-0.86; docs/performance.md), so 500 stays; 250 is the
-    # opt-in for a fast first success.
-    target_update_period: int = 500
+    # [paper: a target net] [ours: period] in updates. 250, not 500 (the default before issue 15): each copy
+    # carries values one step further back from the face, and the 3-4-step paths want ~4 copies. Alone it
+    # halved the updates to success 0.9 but held success worse later on arm; with double DQN it holds it.
+    target_update_period: int = 250
     eps_start: float = 1.0  # [ours] Mnih 2015
     eps_end: float = 0.05  # [ours] between Mnih's 0.1 and CleanRL's 0.01
     eps_decay_steps: int = 12_000  # [ours] env steps: the first 30% of the run (CleanRL uses 10%-50%)
@@ -71,14 +73,13 @@ class DQNConfig:
     torch_threads: int = 1  # [ours] bench/learner.py: 2 threads win only on an idle 2-core box, collapse 3x when shared
     seed: int = 0  # [ours]
     # --- speed (may change on resume: the same maths, other arithmetic or memory layout) ---
-    # [ours, off] the convolutions under torch.autocast(bfloat16); weights, gradients and Adam stay fp32
-    # (master weights), and so do FC 256, the output layer, the Q-values, the TD target, acting and
-    # evaluation. None (auto): bf16 where the CPU computes it natively (AVX512-BF16 or AMX), else fp32 (GPUs
-    # included: unmeasured). bench/learner.py, AMX CPU, batch 32: 1.8x the fp32 updates per CPU second, and
-    # success up to 2000 updates within fp32's seed spread on both rigs; off by default because later in
-    # the run it held success worse on arm (updates 5000-8000, 3 seeds; docs/performance.md). FC 256 in bf16
-    # made ptz learning ~2x slower in updates, hence fp32 there.
-    bf16: bool | None = False
+    # [ours] the convolutions under torch.autocast(bfloat16); weights, gradients and Adam stay fp32 (master
+    # weights), and so do FC 256, the output layer, the Q-values, the TD target, acting and evaluation.
+    # None (auto, the default): bf16 where the CPU computes it natively (AVX512-BF16 or AMX), else fp32
+    # (GPUs included: unmeasured); true / false force it. bench/learner.py, AMX CPU, batch 32: 1.8x the fp32
+    # updates per CPU second. Alone (plain DQN, period 500) it held success worse later on arm; with double
+    # DQN it did not. FC 256 in bf16 made ptz learning ~2x slower in updates, hence fp32 there.
+    bf16: bool | None = None
     channels_last: bool = True  # [ours] NHWC weights: 1.08x updates per CPU second at fp32 (bench/learner.py)
     # [ours, off] torch.compile (inductor) of forward + loss; needs a C compiler. Does not pay here: 1.04x at
     # fp32, 0.97x under bf16, after a 110-150 s compile at the first update (bench/learner.py --compile).

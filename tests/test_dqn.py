@@ -27,6 +27,8 @@ TARGET_ROW = torch.tensor([0.1, 0.5, -0.2, 0.0, 0.0, 0.0, 0.0, 0.3])  # Q_target
 
 def learner_with_constant_target(**cfg) -> DQNLearner:
     torch.manual_seed(0)
+    # the paper's plain DQN target in fp32 unless a test asks otherwise: the TD arithmetic is checked to 1e-5
+    cfg = {"double_dqn": False, "bf16": False, **cfg}
     learner = DQNLearner(DQNConfig(gamma=GAMMA, target_update_period=10_000, max_grad_norm=None, **cfg))
     with torch.no_grad():  # last layer: zero weights, bias = the row -> the same Q-values for every state
         learner.target.head[-1].weight.zero_()
@@ -190,16 +192,21 @@ FAST = dict(total_env_steps=450, learning_starts=100, update_every=1, batch_size
             progress_every_steps=50, torch_threads=1)
 
 
-def test_dqn_learns_the_corridor():
+# The paper's plain DQN target in fp32, and today's defaults (double DQN, bf16 where native). With 350
+# updates every start reaches the goal in both; the share of shortest paths varies with the arithmetic
+# (measured: 1.0 plain fp32; 0.78-0.89 with double DQN and / or bf16), so the bar on it is the paper's row's.
+@pytest.mark.parametrize("arithmetic,min_optimal", [({"double_dqn": False, "bf16": False}, 0.8), ({}, 0.5)],
+                         ids=["paper-dqn-fp32", "defaults"])
+def test_dqn_learns_the_corridor(arithmetic, min_optimal):
     env = gym.make(testenv.ENV_ID)
     progress = []
     t0 = time.perf_counter()
-    result = train(env, DQNConfig(**FAST), eval_fn=lambda learner: greedy_eval(learner, env),
+    result = train(env, DQNConfig(**FAST, **arithmetic), eval_fn=lambda learner: greedy_eval(learner, env),
                    on_progress=progress.append)
     elapsed = time.perf_counter() - t0
     final = result.evals[-1]
     assert final["success"] == 1.0, result.evals
-    assert final["optimal"] >= 0.8, result.evals
+    assert final["optimal"] >= min_optimal, result.evals
     # one update per env step once the replay holds learning_starts transitions (whole episodes)
     assert 300 < result.stats["updates"] <= FAST["total_env_steps"] - FAST["learning_starts"] + 1
     assert progress and progress[-1]["env_steps"] == FAST["total_env_steps"]
@@ -441,8 +448,7 @@ def test_bf16_auto_resolves_by_the_machine_and_an_explicit_choice_wins():
     from facefind_common.train import parse_overrides
 
     cpu = torch.device("cpu")
-    assert DQNConfig().bf16 is False and DQNLearner(DQNConfig()).bf16 is False
-    assert DQNLearner(DQNConfig(bf16=None)).bf16 == native_bf16(cpu)
+    assert DQNConfig().bf16 is None and DQNLearner(DQNConfig()).bf16 == native_bf16(cpu)
     assert DQNLearner(DQNConfig(bf16=False)).bf16 is False and DQNLearner(DQNConfig(bf16=True)).bf16 is True
     assert native_bf16(torch.device("cuda")) is False  # unmeasured on GPUs: auto stays fp32 there
     assert parse_overrides(["bf16=auto"]) == {"bf16": None} == parse_overrides(["bf16=none"])
