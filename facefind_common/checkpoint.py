@@ -259,6 +259,22 @@ def load(directory: str | Path, learner, config: dict, mutable: frozenset[str] =
     return {k: v for k, v in meta["counters"].items() if k != "updates"}
 
 
+def resume_config(directory: str | Path, config, explicit: frozenset[str], mutable: frozenset[str]):
+    """(config, adopted): config with the checkpoint's value for each field that a resumed run must keep and
+    the command line did not set (`explicit`), so that a checkpoint written under older defaults resumes
+    as it was instead of being refused; adopted lists them as 'field=value'. An unreadable checkpoint
+    changes nothing (load() then says what is wrong with it)."""
+    import dataclasses
+
+    try:
+        saved = read(checkpoint_path(directory))[1]["config"]
+    except (CheckpointError, KeyError):
+        return config, []
+    keep = {k: saved[k] for k in _differing_keys(saved, config.to_dict(), mutable | explicit) if k in saved
+            and k in config.to_dict()}
+    return dataclasses.replace(config, **keep), [f"{k}={v}" for k, v in keep.items()]
+
+
 def config_differences(saved: dict, current: dict, mutable: frozenset[str] = frozenset()) -> list[str]:
     """'field: saved -> current' for each field that differs and is not in `mutable`."""
     return [f"{k}: {saved.get(k, '<absent>')!r} -> {current.get(k, '<absent>')!r}"

@@ -233,3 +233,22 @@ def test_background_writer_saves_the_snapshot_not_later_updates_and_skips_while_
     assert meta["counters"] == {"env_steps": 7, "updates": 1}
     assert_same({k.split("/", 1)[1]: v for k, v in tensors.items() if k.startswith("online/")}, at_snapshot)
     assert not torch.equal(params(learner.online)[next(iter(at_snapshot))], next(iter(at_snapshot.values())))
+
+
+def test_a_checkpoint_from_older_defaults_resumes_as_it_was_unless_the_command_line_says_otherwise(tmp_path):
+    old = DQNConfig(target_update_period=500, double_dqn=False)  # the defaults before issue 15
+    ckpt.save(tmp_path, trained_learner(old, steps=1), old.to_dict(), {"env_steps": 5}, np.random.default_rng())
+    today = DQNConfig(total_env_steps=10**6)  # a bookkeeping field may differ and stays as asked
+    cfg, adopted = ckpt.resume_config(tmp_path, today, frozenset(), DQNConfig.RESUME_MUTABLE)
+    assert adopted == ["double_dqn=False", "target_update_period=500"]
+    assert (cfg.double_dqn, cfg.target_update_period, cfg.total_env_steps) == (False, 500, 10**6)
+    assert ckpt.load(tmp_path, DQNLearner(cfg), cfg.to_dict(), DQNConfig.RESUME_MUTABLE) == {"env_steps": 5}
+    # a field set on the command line is kept, so the resume is refused and says how to resume it as it was
+    cfg, adopted = ckpt.resume_config(tmp_path, today, frozenset({"target_update_period"}), DQNConfig.RESUME_MUTABLE)
+    assert adopted == ["double_dqn=False"] and cfg.target_update_period == today.target_update_period
+    with pytest.raises(ckpt.CheckpointError, match="--set target_update_period=500"):
+        ckpt.load(tmp_path, DQNLearner(cfg), cfg.to_dict(), DQNConfig.RESUME_MUTABLE)
+    # no checkpoint, or an unreadable one: nothing adopted (load says what is wrong)
+    assert ckpt.resume_config(tmp_path / "none", today, frozenset(), DQNConfig.RESUME_MUTABLE) == (today, [])
+    ckpt.checkpoint_path(tmp_path).write_bytes(b"not a checkpoint")
+    assert ckpt.resume_config(tmp_path, today, frozenset(), DQNConfig.RESUME_MUTABLE) == (today, [])

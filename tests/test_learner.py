@@ -97,3 +97,11 @@ def test_learner_checkpoint_flags():
     assert parse_args([]).checkpoint_every_s == 60.0
     with pytest.raises(SystemExit):
         parse_args(["--checkpoint-every-s", "0"])
+
+
+def test_learner_remembers_which_dqn_fields_its_command_line_set():
+    from services.learner.learner import parse_args
+
+    assert parse_args([]).dqn_set == frozenset()
+    cfg = parse_args(["--set", "lr=1e-3", "--set", "double_dqn=false"])
+    assert cfg.dqn_set == {"lr", "double_dqn"} and cfg.dqn.double_dqn is False
