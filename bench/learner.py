@@ -23,7 +23,7 @@ variants use it. With two threads the CPU figure counts both threads, so there o
     .venv/bin/python bench/learner.py            # machine peaks + speed flags (~2 min on 2 cores)
     .venv/bin/python bench/learner.py --quick    # fewer repetitions
     .venv/bin/python bench/learner.py --compile  # also torch.compile (adds compilation, timed)
-    .venv/bin/python bench/learner.py --all      # also the smaller variants (conversion, gathering, acting)
+    .venv/bin/python bench/learner.py --all      # also the smaller variants (conversion, conv 1, gathering, acting)
 """
 
 from __future__ import annotations
@@ -240,6 +240,22 @@ def conversion_variants(cfg, rng, chunk, reps) -> dict:
     }, chunk, reps)
 
 
+def conv1_variants(rng, reps) -> dict:
+    """The full bf16 update (plain DQN) with conv 1 as network.conv1_by_patches (what runs) and as oneDNN's
+    convolution on scaled floats (before), at batch 32, 128 and 256; both in the same process, interleaved."""
+    fns = {}
+    for batch in (32, 128, 256):
+        for how in ("patches [runs]", "oneDNN convolution"):
+            learner = DQNLearner(DQNConfig(bf16=True, double_dqn=False, batch_size=batch))
+            if how != "patches [runs]":
+                for net in (learner.online, learner.target):  # the forward of QNetwork before the patch path
+                    net.forward = lambda obs, n=net: n.q_from_scaled(obs.reshape(-1, 1, 84, 84).float().mul_(1 / 255))
+            resident = resident_batch(learner, batch, rng)
+            fns[f"batch {batch}, conv 1 {how}"] = (lambda lr=learner, t=resident: lr.update_tensors(*t),
+                                                    max(1, 320 // batch))
+    return interleaved_n(fns, reps)
+
+
 def sampling_variants(replay: ReplayBuffer, batch_size: int, rng, reps: int) -> dict:
     """Gathering a batch of frames: fancy indexing (what sample() does) vs np.take into reused buffers."""
     idx = lambda: replay._uniform_slots(batch_size, rng)  # noqa: E731
@@ -362,6 +378,9 @@ def main() -> None:
         print(f"\nthe tables below use {torch.get_num_threads()} thread(s) (--table-threads)")
         print("\nuint8 -> float32 placement, online forward+backward+Adam, ms/step (wall, CPU)")
         for name, (w, c) in conversion_variants(cfg, rng, chunk, reps).items():
+            print(f"  {name:<56} {w * 1e3:8.2f} {c * 1e3:8.2f}")
+        print("\nconv 1 under bf16, full update, ms/update (wall, CPU)")
+        for name, (w, c) in conv1_variants(rng, reps).items():
             print(f"  {name:<56} {w * 1e3:8.2f} {c * 1e3:8.2f}")
         print("\nbatch gathering, ms/batch of 32 (obs + next_obs) (wall, CPU)")
         for name, (w, c) in sampling_variants(replay, cfg.batch_size, rng, reps).items():

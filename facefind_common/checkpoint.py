@@ -15,6 +15,7 @@ import dqn.py, which imports it.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import hashlib
 import json
 import math
@@ -264,14 +265,12 @@ def resume_config(directory: str | Path, config, explicit: frozenset[str], mutab
     the command line did not set (`explicit`), so that a checkpoint written under older defaults resumes
     as it was instead of being refused; adopted lists them as 'field=value'. An unreadable checkpoint
     changes nothing (load() then says what is wrong with it)."""
-    import dataclasses
-
     try:
         saved = read(checkpoint_path(directory))[1]["config"]
     except (CheckpointError, KeyError):
         return config, []
-    keep = {k: saved[k] for k in _differing_keys(saved, config.to_dict(), mutable | explicit) if k in saved
-            and k in config.to_dict()}
+    current = config.to_dict()
+    keep = {k: saved[k] for k in _differing_keys(saved, current, mutable | explicit) if k in saved and k in current}
     return dataclasses.replace(config, **keep), [f"{k}={v}" for k, v in keep.items()]
 
 

@@ -150,7 +150,7 @@ class DQNLearner:
     def __init__(self, cfg: DQNConfig, device: str | torch.device = "cpu"):
         self.cfg = cfg
         self.device = resolve_device(device)
-        self.bf16 = native_bf16(self.device) if cfg.bf16 is None else cfg.bf16  # what runs: auto resolved
+        self.bf16 = uses_bf16(cfg, self.device)
         layout = torch.channels_last if cfg.channels_last else torch.contiguous_format
         self.online = QNetwork(cfg.n_actions, cfg.dueling).to(self.device, memory_format=layout)
         self.target = copy.deepcopy(self.online).requires_grad_(False)
@@ -232,6 +232,11 @@ class DQNLearner:
 
 
 DEVICES = ("cpu", "cuda", "mps")
+
+
+def uses_bf16(cfg: DQNConfig, device: torch.device) -> bool:
+    """Whether the update runs under bf16 on `device`: cfg.bf16, with None (auto) resolved by native_bf16."""
+    return native_bf16(device) if cfg.bf16 is None else cfg.bf16
 
 
 def native_bf16(device: torch.device) -> bool:

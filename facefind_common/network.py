@@ -86,7 +86,7 @@ def conv1_by_patches(conv: nn.Conv2d, frames: torch.Tensor) -> torch.Tensor:
 
     The same maths as `conv(frames.float() / 255)`, in a form the CPU runs faster under bf16: oneDNN runs a
     one-input-channel 8x8 stride-4 convolution far below the other layers' rate; this gather plus a
-    (N*400, 64) x (64, 32) matmul made the whole bf16 update 1.06-1.10x faster (docs/performance.md). At fp32
+    (N*400, 64) x (64, 32) matmul makes the whole bf16 update ~1.05x faster (bench/learner.py --all). At fp32
     oneDNN's convolution is the faster one (0.92-0.94x), so fp32 keeps it. uint8 -> bfloat16 is exact for
     0..255: the input is not rounded at all. The result is (N, 32, 20, 20) in channels_last memory.
     """

@@ -174,7 +174,7 @@ def run(args) -> int:
     from tqdm import tqdm
 
     from .capture import format_persons, parse_persons
-    from .dqn import DeviceUnavailable, native_bf16, resolve_device, train
+    from .dqn import DeviceUnavailable, resolve_device, train, uses_bf16
     from .envs import make_replay_env, make_sim_env
 
     try:  # before any capture is rendered: a missing GPU is a usage error (exit 2)
@@ -209,7 +209,7 @@ def run(args) -> int:
                     "randomise": getattr(args, "randomise", None) and args.randomise.to_dict()}
     run_dir.mkdir(parents=True, exist_ok=True)
     # "precision": what bf16=None (auto) resolved to on this machine, as the run's numbers depend on it
-    precision = "bf16" if (native_bf16(device) if cfg.bf16 is None else cfg.bf16) else "fp32"
+    precision = "bf16" if uses_bf16(cfg, device) else "fp32"
     (run_dir / "config.json").write_text(json.dumps({"dqn": cfg.to_dict(), "env": env_desc,
                                                      "precision": precision}, indent=2))
 
