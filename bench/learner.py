@@ -23,7 +23,7 @@ variants use it. With two threads the CPU figure counts both threads, so there o
     .venv/bin/python bench/learner.py            # machine peaks + speed flags (~2 min on 2 cores)
     .venv/bin/python bench/learner.py --quick    # fewer repetitions
     .venv/bin/python bench/learner.py --compile  # also torch.compile (adds compilation, timed)
-    .venv/bin/python bench/learner.py --all      # also the smaller variants (conversion, conv 1, gathering, acting)
+    .venv/bin/python bench/learner.py --all      # also the smaller variants (conversion, conv stack, gathering, acting)
 """
 
 from __future__ import annotations
@@ -146,12 +146,15 @@ def speed_flags(args) -> dict[str, dict]:
         "fp32 foreach Adam [issue baseline]": {**plain, "bf16": False, "fused_adam": False},
         "fp32 fused Adam": {**plain, "bf16": False},
         "fp32 contiguous (no channels_last)": {**plain, "bf16": False, "channels_last": False},
-        "bf16 (conv 1 by patches; FC fp32)": {**plain, "bf16": True},
+        "bf16 (features_16bit; FC fp32)": {**plain, "bf16": True},
         "default: double DQN, bf16=auto": {},
         "fp32 batch 128 / 4 steps": {**plain, "bf16": False, "batch_size": 128, "update_every": 4},
         "bf16 batch 64 / 2 steps": {**plain, "bf16": True, "batch_size": 64, "update_every": 2},
         "bf16 batch 128 / 4 steps": {**plain, "bf16": True, "batch_size": 128, "update_every": 4},
         "bf16 batch 256 / 8 steps": {**plain, "bf16": True, "batch_size": 256, "update_every": 8},
+        "double DQN, bf16, batch 64 / 2 steps": {"bf16": True, "batch_size": 64, "update_every": 2},
+        "double DQN, bf16, batch 128 / 4 steps": {"bf16": True, "batch_size": 128, "update_every": 4},
+        "double DQN, bf16, batch 256 / 8 steps": {"bf16": True, "batch_size": 256, "update_every": 8},
     }
     if args.compile:
         flags["compile fp32"] = {**plain, "compile": True, "bf16": False}
@@ -240,19 +243,20 @@ def conversion_variants(cfg, rng, chunk, reps) -> dict:
     }, chunk, reps)
 
 
-def conv1_variants(rng, reps) -> dict:
-    """The full bf16 update (plain DQN) with conv 1 as network.conv1_by_patches (what runs) and as oneDNN's
-    convolution on scaled floats (before), at batch 32, 128 and 256; both in the same process, interleaved."""
+def conv_stack_variants(rng, reps) -> dict:
+    """The full bf16 update (double DQN) with the conv stack as QNetwork.features_16bit (what runs: conv 1 over
+    4x4 blocks, ReLUs fused into oneDNN's convolutions) and as plain autocast convolutions with separate ReLUs,
+    at batch 32, 128 and 256; both in the same process, interleaved."""
     fns = {}
     for batch in (32, 128, 256):
-        for how in ("patches [runs]", "oneDNN convolution"):
-            learner = DQNLearner(DQNConfig(bf16=True, double_dqn=False, batch_size=batch))
-            if how != "patches [runs]":
-                for net in (learner.online, learner.target):  # the forward of QNetwork before the patch path
+        for how in ("features_16bit [runs]", "autocast convolutions"):
+            learner = DQNLearner(DQNConfig(bf16=True, batch_size=batch))
+            if how != "features_16bit [runs]":
+                for net in (learner.online, learner.target):  # QNetwork's forward without its 16-bit stack
                     net.forward = lambda obs, n=net: n.q_from_scaled(obs.reshape(-1, 1, 84, 84).float().mul_(1 / 255))
             resident = resident_batch(learner, batch, rng)
-            fns[f"batch {batch}, conv 1 {how}"] = (lambda lr=learner, t=resident: lr.update_tensors(*t),
-                                                    max(1, 320 // batch))
+            fns[f"batch {batch}, {how}"] = (lambda lr=learner, t=resident: lr.update_tensors(*t),
+                                            max(1, 320 // batch))
     return interleaved_n(fns, reps)
 
 
@@ -379,8 +383,8 @@ def main() -> None:
         print("\nuint8 -> float32 placement, online forward+backward+Adam, ms/step (wall, CPU)")
         for name, (w, c) in conversion_variants(cfg, rng, chunk, reps).items():
             print(f"  {name:<56} {w * 1e3:8.2f} {c * 1e3:8.2f}")
-        print("\nconv 1 under bf16, full update, ms/update (wall, CPU)")
-        for name, (w, c) in conv1_variants(rng, reps).items():
+        print("\nthe conv stack under bf16, full update, ms/update (wall, CPU)")
+        for name, (w, c) in conv_stack_variants(rng, reps).items():
             print(f"  {name:<56} {w * 1e3:8.2f} {c * 1e3:8.2f}")
         print("\nbatch gathering, ms/batch of 32 (obs + next_obs) (wall, CPU)")
         for name, (w, c) in sampling_variants(replay, cfg.batch_size, rng, reps).items():

@@ -18,7 +18,6 @@ from facefind_common.dqn import (
     make_replay,
     train,
 )
-from facefind_common.network import conv1_by_patches
 from facefind_common.replay import Batch, Segment
 
 GAMMA = 0.9
@@ -311,7 +310,7 @@ def test_bf16_runs_the_convolutions_and_keeps_the_fully_connected_layers_in_fp32
     obs = torch.from_numpy(hand_batch().obs)
     with torch.autocast("cpu", torch.bfloat16):
         q = net(obs)
-        features = net.features[1:](conv1_by_patches(net.features[0], obs.reshape(-1, 1, 84, 84)))
+        features = net.features_16bit(obs.reshape(-1, 1, 84, 84))
     assert features.dtype == torch.bfloat16 and q.dtype == torch.float32
     # the Q-values are the fp32 FC 256 and output layer applied to the bf16 conv features, nothing rounded after
     torch.testing.assert_close(q, net.head(features.float()), rtol=1e-6, atol=1e-7)

@@ -1,7 +1,8 @@
 import pytest
 import torch
 
-from facefind_common.network import QNetwork, conv1_by_patches, fingerprint, frames_nchw
+from facefind_common import network
+from facefind_common.network import ConvReLU, QNetwork, _conv1_as_2x2, fingerprint, frames_nchw, space_to_depth
 
 
 def conv_params(c_in, c_out, k):
@@ -79,23 +80,60 @@ def test_fingerprint_depends_on_architecture_not_on_values():
 
 
 @pytest.mark.parametrize("shape", [(6, 1, 84, 84), (6, 84, 84), (6, 84, 84, 1)])
-def test_bf16_conv1_by_patches_is_the_convolution(shape):
-    """Under bf16 conv 1 runs as a matmul over gathered 8x8 patches: the same values and weight gradients as
-    the convolution, to bfloat16's rounding (a wrong patch index would be off by the activations' scale)."""
+def test_space_to_depth_conv1_is_the_8x8_stride_4_convolution(shape):
+    """Conv 1 as a 2x2 convolution over 4x4 blocks: the fp32 convolution's values and weight gradients, exactly
+    up to summation order (a wrong block index or weight permutation would be off by the activations' scale)."""
     torch.manual_seed(0)
     conv = torch.nn.Conv2d(1, 32, kernel_size=8, stride=4)
     frames = torch.randint(0, 256, shape, dtype=torch.uint8)
     ref = torch.nn.functional.conv2d(frames.reshape(6, 1, 84, 84).float() / 255, conv.weight, conv.bias, stride=4)
-    ref.square().sum().backward()
-    ref_grad, conv.weight.grad = conv.weight.grad.clone(), None
+    ref_grad = torch.autograd.grad(ref.square().sum(), conv.weight)[0]
+    blocks = space_to_depth(frames_nchw(frames), torch.bfloat16)  # exact: pixels are integers 0..255
+    assert blocks.shape == (6, 16, 21, 21) and blocks.is_contiguous(memory_format=torch.channels_last)
+    got = torch.nn.functional.conv2d(blocks.float(), _conv1_as_2x2(conv), conv.bias)  # fp32, to compare tightly
+    torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(torch.autograd.grad(got.square().sum(), conv.weight)[0], ref_grad, rtol=1e-4, atol=1e-4)
+    with pytest.raises(ValueError, match="16-bit"):
+        space_to_depth(frames_nchw(frames), torch.float32)
+
+
+@pytest.mark.parametrize("fused", [True, False], ids=["oneDNN-fused", "plain"])
+@pytest.mark.parametrize("stride, needs_x", [(1, False), (2, True)])
+def test_conv_relu_matches_relu_of_conv2d_with_gradients(fused, stride, needs_x, monkeypatch):
+    if not fused:
+        monkeypatch.setattr(network, "_FUSED_CONV_RELU", None)
+    elif network._FUSED_CONV_RELU is None:
+        pytest.skip("this torch has no oneDNN fused convolution")
+    torch.manual_seed(0)
+    x = torch.randn(4, 32, 20, 20).contiguous(memory_format=torch.channels_last).requires_grad_(needs_x)
+    w = torch.randn(64, 32, 4, 4, requires_grad=True)
+    b = torch.randn(64, requires_grad=True)
+    ref = torch.relu(torch.nn.functional.conv2d(x, w, b, stride))
+    got = ConvReLU.apply(x, w, b, stride)
+    torch.testing.assert_close(got, ref, rtol=1e-4, atol=1e-4)
+    assert (got == 0).float().mean() > 0.3  # the ReLU did cut: the mask matters below
+    upstream = torch.randn_like(ref)
+    inputs = (x, w, b) if needs_x else (w, b)
+    for g_got, g_ref in zip(torch.autograd.grad(got, inputs, upstream), torch.autograd.grad(ref, inputs, upstream)):
+        torch.testing.assert_close(g_got, g_ref, rtol=1e-3, atol=1e-3)
+
+
+@pytest.mark.parametrize("shape", [(6, 1, 84, 84), (6, 84, 84), (6, 84, 84, 1)])
+def test_16bit_conv_stack_follows_the_fp32_one(shape):
+    """QNetwork.features_16bit (what a bf16 forward runs): the fp32 stack's features and every conv weight's
+    gradient to bfloat16's rounding, which the plain autocast convolutions share (~2-3 % of the norm)."""
+    torch.manual_seed(0)
+    net = QNetwork().to(memory_format=torch.channels_last)
+    frames = torch.randint(0, 256, shape, dtype=torch.uint8)
+    convs = [p for n, p in net.named_parameters() if n.startswith("features.")]
+    ref = net.features(frames_nchw(frames).float() / 255)
+    ref_grads = torch.autograd.grad(ref.square().sum(), convs)
     with torch.autocast("cpu", torch.bfloat16):
-        got = conv1_by_patches(conv, frames_nchw(frames))
-    assert got.shape == (6, 32, 20, 20) and got.dtype == torch.bfloat16
-    assert got.is_contiguous(memory_format=torch.channels_last)
-    scale = ref.abs().max()
-    assert (got.float() - ref.detach()).abs().max() < 0.01 * scale
-    got.float().square().sum().backward()
-    assert (conv.weight.grad - ref_grad).abs().max() < 0.02 * ref_grad.abs().max()
+        got = net.features_16bit(frames_nchw(frames))
+    assert got.dtype == torch.bfloat16 and got.shape == ref.shape == (6, 64 * 7 * 7)
+    assert (got.float() - ref).abs().max() < 0.02 * ref.abs().max()
+    for g, r in zip(torch.autograd.grad(got.float().square().sum(), convs), ref_grads):
+        assert (g - r).norm() < 0.06 * r.norm()
 
 
 def test_bf16_q_values_follow_the_fp32_ones():
