@@ -114,7 +114,8 @@ def test_conv_relu_matches_relu_of_conv2d_with_gradients(fused, stride, needs_x,
     assert (got == 0).float().mean() > 0.3  # the ReLU did cut: the mask matters below
     upstream = torch.randn_like(ref)
     inputs = (x, w, b) if needs_x else (w, b)
-    for g_got, g_ref in zip(torch.autograd.grad(got, inputs, upstream), torch.autograd.grad(ref, inputs, upstream)):
+    for g_got, g_ref in zip(torch.autograd.grad(got, inputs, upstream), torch.autograd.grad(ref, inputs, upstream),
+                            strict=True):
         torch.testing.assert_close(g_got, g_ref, rtol=1e-3, atol=1e-3)
 
 
@@ -132,7 +133,7 @@ def test_16bit_conv_stack_follows_the_fp32_one(shape):
         got = net.features_16bit(frames_nchw(frames))
     assert got.dtype == torch.bfloat16 and got.shape == ref.shape == (6, 64 * 7 * 7)
     assert (got.float() - ref).abs().max() < 0.02 * ref.abs().max()
-    for g, r in zip(torch.autograd.grad(got.float().square().sum(), convs), ref_grads):
+    for g, r in zip(torch.autograd.grad(got.float().square().sum(), convs), ref_grads, strict=True):
         assert (g - r).norm() < 0.06 * r.norm()
 
 
