@@ -55,8 +55,6 @@ FLAGS: dict[str, list[str]] = {
     "bf16-b256-t31": ["bf16=true", PLAIN, "batch_size=256", "update_every=8", "target_update_period=31",
                       "lr=7e-4"],
     # today's double-DQN target at larger batches, the same samples per env step and target period in env steps
-    "ddqn-b64-t125": ["bf16=true", "double_dqn=true", "batch_size=64", "update_every=2", "target_update_period=125",
-                      "lr=3.5e-4"],
     "ddqn-b128-t62": ["bf16=true", "double_dqn=true", "batch_size=128", "update_every=4", "target_update_period=62",
                       "lr=5e-4"],
     "ddqn-b256-t31": ["bf16=true", "double_dqn=true", "batch_size=256", "update_every=8", "target_update_period=31",
@@ -65,7 +63,8 @@ FLAGS: dict[str, list[str]] = {
                              "target_update_period=62", "lr=1e-3"],
     "ddqn-b256-t31-lr1.4e-3": ["bf16=true", "double_dqn=true", "batch_size=256", "update_every=8",
                                "target_update_period=31", "lr=1.4e-3"],
-    "default-n3": ["n_step=3"],  # today's default with 3-step returns (Rainbow's n)
+    # the default with 3-step returns (Rainbow's n)
+    "default-n3": ["bf16=auto", "double_dqn=true", "target_update_period=250", "n_step=3"],
     "compile-bf16-b128": ["compile=true", "bf16=true", PLAIN, "batch_size=128", "update_every=4",
                           "target_update_period=125", "lr=1e-3"],
 }

@@ -40,7 +40,9 @@ class DQNConfig:
     # they reach success 0.9 in half the updates or fewer and hold it better over whole runs on arm
     # (docs/performance.md); the shipped weights were trained with it.
     double_dqn: bool = True
-    n_step: int = 1  # [ours, off at 1] paper: one-step (s, a, r, s'); Ape-X/Rainbow use 3
+    # [ours, off at 1] paper: one-step (s, a, r, s'); Ape-X/Rainbow use 3. With the defaults (issue 15) 3 made
+    # ptz reach success 0.9 sooner and arm later (docs/performance.md), so it stays 1.
+    n_step: int = 1
     # --- optimiser ---
     lr: float = 2.5e-4  # [ours] Adam at Mnih 2015's 2.5e-4; the paper names no optimiser
     adam_eps: float = 1.5e-4  # [ours] Rainbow (Hessel 2018): a larger eps steadies Adam at batch 32
@@ -76,9 +78,10 @@ class DQNConfig:
     # [ours] the convolutions under torch.autocast(bfloat16); weights, gradients and Adam stay fp32 (master
     # weights), and so do FC 256, the output layer, the Q-values, the TD target, acting and evaluation.
     # None (auto, the default): bf16 where the CPU computes it natively (AVX512-BF16 or AMX), else fp32
-    # (GPUs included: unmeasured); true / false force it. bench/learner.py, AMX CPU, batch 32: 1.8x the fp32
-    # updates per CPU second. Alone (plain DQN, period 500) it held success worse later on arm; with double
-    # DQN it did not. FC 256 in bf16 made ptz learning ~2x slower in updates, hence fp32 there.
+    # (GPUs included: unmeasured); true / false force it. bench/learner.py, AMX CPU, batch 32: 2.0x the fp32
+    # updates per CPU second (plain DQN; QNetwork.features_16bit). Alone (plain DQN, period 500) it held
+    # success worse later on arm; with double DQN it did not. FC 256 in bf16 made ptz learning ~2x slower in
+    # updates, hence fp32 there.
     bf16: bool | None = None
     channels_last: bool = True  # [ours] NHWC weights: 1.08x updates per CPU second at fp32 (bench/learner.py)
     # [ours, off] torch.compile (inductor) of forward + loss; needs a C compiler. Does not pay here: 1.04x at

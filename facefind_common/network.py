@@ -118,13 +118,17 @@ def _conv1_as_2x2(conv: nn.Conv2d) -> torch.Tensor:
 
 
 def _fused_conv_relu_op():
+    """oneDNN's convolution with a ReLU post-op (what torch.compile's CPU backend emits for conv + ReLU), where
+    this torch has it and oneDNN runs bf16 on this CPU; else None (ConvReLU then runs relu(conv2d))."""
     try:
-        return torch.ops.mkldnn._convolution_pointwise  # what torch.compile's CPU backend emits for conv + ReLU
+        if torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported():
+            return torch.ops.mkldnn._convolution_pointwise
     except (AttributeError, RuntimeError):
-        return None
+        pass
+    return None
 
 
-_FUSED_CONV_RELU = _fused_conv_relu_op() if torch.backends.mkldnn.is_available() else None
+_FUSED_CONV_RELU = _fused_conv_relu_op()
 
 
 class ConvReLU(torch.autograd.Function):
