@@ -161,8 +161,9 @@ def plot(results: list[dict], path: Path) -> None:
                                           ("cpu_s", "CPU s to >= 0.9"))):
             ax = axes[0][2 * i + j]
             for k, flag in enumerate(flags):
-                ys = [r[key] for r in results if r["rig"] == rig and r["flag"] == flag and r[key] is not None]
-                ax.scatter([k] * len(ys), ys, color=f"C{k}")
+                ys = sorted(r[key] for r in results if r["rig"] == rig and r["flag"] == flag and r[key] is not None)
+                spread = [k + 0.5 * (i / (len(ys) - 1) - 0.5) if len(ys) > 1 else k for i in range(len(ys))]
+                ax.scatter(spread, ys, color=f"C{k}", s=12)  # spread sideways: equal values stay countable
                 if ys:
                     ax.hlines(statistics.median(ys), k - 0.3, k + 0.3, color=f"C{k}")
             ax.set_xticks(range(len(flags)), flags, rotation=20, fontsize=8)
