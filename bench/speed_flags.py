@@ -63,8 +63,11 @@ FLAGS: dict[str, list[str]] = {
                              "target_update_period=62", "lr=1e-3"],
     "ddqn-b256-t31-lr1.4e-3": ["bf16=true", "double_dqn=true", "batch_size=256", "update_every=8",
                                "target_update_period=31", "lr=1.4e-3"],
-    # the default with 3-step returns (Rainbow's n)
+    # the default with 2- or 3-step returns (Rainbow's n is 3), or a shorter target period
     "default-n3": ["bf16=auto", "double_dqn=true", "target_update_period=250", "n_step=3"],
+    "default-n2": ["bf16=auto", "double_dqn=true", "target_update_period=250", "n_step=2"],
+    "default-t125": ["bf16=auto", "double_dqn=true", "target_update_period=125"],
+    "default-t175": ["bf16=auto", "double_dqn=true", "target_update_period=175"],
     "compile-bf16-b128": ["compile=true", "bf16=true", PLAIN, "batch_size=128", "update_every=4",
                           "target_update_period=125", "lr=1e-3"],
 }

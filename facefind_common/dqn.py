@@ -62,6 +62,8 @@ class DQNConfig:
     # [paper: a target net] [ours: period] in updates. 250, not 500 (the default before issue 15): each copy
     # carries values one step further back from the face, and the 3-4-step paths want ~4 copies. Alone it
     # halved the updates to success 0.9 but held success worse later on arm; with double DQN it holds it.
+    # 125 (session 7) passed 0.9 at update 1000 on 9 ptz seeds of 10 (250: 14 of 40) but held arm a little
+    # lower over whole runs: a candidate, not yet the default (docs/performance.md).
     target_update_period: int = 250
     eps_start: float = 1.0  # [ours] Mnih 2015
     eps_end: float = 0.05  # [ours] between Mnih's 0.1 and CleanRL's 0.01
