@@ -99,9 +99,19 @@ def test_learner_checkpoint_flags():
         parse_args(["--checkpoint-every-s", "0"])
 
 
-def test_learner_remembers_which_dqn_fields_its_command_line_set():
+def test_learner_resumes_a_checkpoint_from_older_defaults_as_it_was_unless_its_command_line_says(tmp_path):
+    import torch
+
+    from facefind_common import checkpoint as ckpt
+    from facefind_common.dqn import DQNLearner
     from services.learner.learner import parse_args
 
-    assert parse_args([]).dqn_set == frozenset()
-    cfg = parse_args(["--set", "lr=1e-3", "--set", "double_dqn=false"])
-    assert cfg.dqn_set == {"lr", "double_dqn"} and cfg.dqn.double_dqn is False
+    old = DQNConfig(target_update_period=500, double_dqn=False, batch_size=64)  # not today's defaults
+    torch.manual_seed(0)
+    ckpt.save(tmp_path / "checkpoint", DQNLearner(old), old.to_dict(), {"env_steps": 5}, np.random.default_rng())
+    cfg = parse_args(["--run-dir", str(tmp_path)])
+    assert (cfg.dqn.target_update_period, cfg.dqn.double_dqn, cfg.dqn.batch_size) == (500, False, 64)
+    assert cfg.replay_ratio == 64.0  # the default ratio follows the adopted batch (batch / update_every)
+    cfg = parse_args(["--run-dir", str(tmp_path), "--set", "target_update_period=250", "--replay-ratio", "32"])
+    assert (cfg.dqn.target_update_period, cfg.dqn.double_dqn, cfg.replay_ratio) == (250, False, 32.0)
+    assert parse_args(["--run-dir", str(tmp_path / "fresh")]).dqn == DQNConfig()  # no checkpoint: as asked

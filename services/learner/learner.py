@@ -68,7 +68,6 @@ class LearnerConfig:
     inbox_capacity: int = 4096  # segments; ~20 transitions each
     device: str = "cpu"  # torch device of the networks and the update (cpu, cuda, mps)
     dqn: DQNConfig = field(default_factory=DQNConfig)
-    dqn_set: frozenset[str] = frozenset()  # the DQNConfig fields the command line set (--set)
 
 
 class Learner:
@@ -309,30 +308,27 @@ def parse_args(argv=None) -> LearnerConfig:
     if a.run_dir.exists() and not a.run_dir.is_dir():
         p.error(f"argument --run-dir: {a.run_dir} is a file, not a folder")
     try:
-        dqn = DQNConfig(**parse_overrides(a.set or []))
+        overrides = parse_overrides(a.set or [])
+        dqn = DQNConfig(**overrides)
     except ValueError as e:  # each --set passed on its own; together they did not
         p.error(f"argument --set: {str(e).removeprefix('--set: ').removeprefix('--set ')}")
+    # A checkpoint from a version with other defaults resumes as it was, not refused into a restart loop.
+    dqn, adopted = ckpt.resume_config(a.run_dir / "checkpoint", dqn, frozenset(overrides), DQNConfig.RESUME_MUTABLE)
+    if adopted:
+        print(f"learner: resuming with the checkpoint's {' '.join(adopted)} (today's defaults differ; "
+              "--set one to change it, which the resume then refuses)", flush=True)
     # batch 128 every 4 env steps draws the same 32 samples per transition as batch 32 every step
     ratio = a.replay_ratio if a.replay_ratio is not None else dqn.batch_size / dqn.update_every
     return LearnerConfig(rig=a.rig, run_dir=a.run_dir, connect=tuple(a.connect or d.connect), mode=a.mode,
                          replay_ratio=ratio, publish_every=a.publish_every,
                          checkpoint_every=a.checkpoint_every, checkpoint_every_s=a.checkpoint_every_s,
                          progress_every=a.progress_every, weights_dtype=a.weights_dtype,
-                         max_updates=a.max_updates, device=a.device, dqn=dqn,
-                         dqn_set=frozenset(parse_overrides(a.set or [])))
+                         max_updates=a.max_updates, device=a.device, dqn=dqn)
 
 
 def main(argv=None) -> int:
     cfg = parse_args(argv)
     cfg.run_dir.mkdir(parents=True, exist_ok=True)
-    # A checkpoint from a version with other defaults resumes as it was, not refused into a restart loop.
-    before = cfg.dqn
-    cfg.dqn, adopted = ckpt.resume_config(cfg.run_dir / "checkpoint", cfg.dqn, cfg.dqn_set, DQNConfig.RESUME_MUTABLE)
-    if cfg.replay_ratio == before.batch_size / before.update_every:  # the default ratio follows the batch
-        cfg.replay_ratio = cfg.dqn.batch_size / cfg.dqn.update_every
-    if adopted:
-        print(f"learner: resuming with the checkpoint's {' '.join(adopted)} (today's defaults differ; "
-              "--set one to change it, which the resume then refuses)", flush=True)
     (cfg.run_dir / "learner.json").write_text(json.dumps(
         {**{k: str(v) for k, v in cfg.__dict__.items() if k != "dqn"}, "dqn": cfg.dqn.to_dict()}, indent=2))
     with bus.open_session(cfg.mode, connect=cfg.connect, role="learner") as session:
