@@ -26,10 +26,12 @@ $(NODE_READER): tests/node/package-lock.json
 
 test: $(STAMP) $(NODE_READER)
 	$(VENV)/bin/ruff check .
+	$(VENV)/bin/lint-imports
 	$(PY) -m pytest -q $(ARGS)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
+	$(VENV)/bin/lint-imports
 
 # `docker compose up` on a real Docker engine (tests/compose_real/run.py; docs/compose.md). Needs a running
 # dockerd (root) and debootstrap; Compose v2 is PyPI's compose-go, pinned here, in its own tool venv.

@@ -114,7 +114,7 @@ services:
     <<: *facefind
     cpu_shares: 128
     depends_on: []
-    command: ["python", "-m", "services.ptz_bridge.simcam", "--host", "0.0.0.0", "--persons", "0",
+    command: ["python", "-m", "services.camera_emulator", "--host", "0.0.0.0", "--persons", "0",
               "--time-scale", "0.25"]
     healthcheck:
       test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8080/state')"]

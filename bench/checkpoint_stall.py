@@ -23,9 +23,9 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from facefind_common import checkpoint as ckpt  # noqa: E402
-from facefind_common.dqn import DQNConfig, DQNLearner  # noqa: E402
-from facefind_common.replay import Batch  # noqa: E402
+from facefind_common.rl import checkpoint as ckpt  # noqa: E402
+from facefind_common.rl.dqn import DQNConfig, DQNLearner  # noqa: E402
+from facefind_common.rl.replay_memory import Batch  # noqa: E402
 
 
 def batch(n: int, seed: int) -> Batch:

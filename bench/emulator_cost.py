@@ -1,6 +1,6 @@
-"""CPU and memory of the emulated camera (`python -m services.ptz_bridge.simcam`) while it stands still.
+"""CPU and memory of the emulated camera (`python -m services.camera_emulator`) while it stands still.
 
-Starts `python -m services.ptz_bridge.simcam --persons 0 --time-scale 0.25` (as `facefind up` and Compose
+Starts `python -m services.camera_emulator --persons 0 --time-scale 0.25` (as `facefind up` and Compose
 run it) on free loopback ports, optionally attaches an MJPEG client (a thread that reads the stream's bytes
 and counts frames, as the bridge's grabber would, without decoding them here), optionally drives the
 camera to `--moves` random grid poses over VISCA/UDP first (what a collecting bridge does: this is where
@@ -29,15 +29,15 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from facefind_common.grid import ptz_grid  # noqa: E402
-from facefind_common.visca import EVI_D70  # noqa: E402
-from services.ptz_bridge.driver import PTZCamera  # noqa: E402
+from facefind_common.camera.driver import PTZCamera  # noqa: E402
+from facefind_common.camera.visca import EVI_D70  # noqa: E402
+from facefind_common.core.grid import ptz_grid  # noqa: E402
 
 TICK = os.sysconf("SC_CLK_TCK")
 
 
 def start_simcam(extra: list[str]) -> tuple[subprocess.Popen, dict]:
-    cmd = [sys.executable, "-m", "services.ptz_bridge.simcam", "--persons", "0", "--time-scale", "0.25",
+    cmd = [sys.executable, "-m", "services.camera_emulator", "--persons", "0", "--time-scale", "0.25",
            "--serial-port", "0", "--tcp-port", "0", "--udp-port", "0", "--http-port", "0", *extra]
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, text=True)
     ready, _, _ = select.select([proc.stdout], [], [], 60.0)

@@ -113,7 +113,7 @@ def table(results: list[dict], evals_at: list[int]) -> str:
 
 
 def main() -> int:
-    from facefind_common.capture import CaptureSpec
+    from facefind_common.envs.capture import CaptureSpec
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--rows", default=DEFAULT_ROWS, help=f"comma list of: {', '.join(ROWS)}")

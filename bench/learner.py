@@ -41,9 +41,9 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from facefind_common.dqn import DQNConfig, DQNLearner, make_replay  # noqa: E402
-from facefind_common.network import QNetwork  # noqa: E402
-from facefind_common.replay import ReplayBuffer, Segment  # noqa: E402
+from facefind_common.rl.dqn import DQNConfig, DQNLearner, make_replay  # noqa: E402
+from facefind_common.rl.network import QNetwork  # noqa: E402
+from facefind_common.rl.replay_memory import ReplayBuffer, Segment  # noqa: E402
 
 SEGMENT_STEPS = 20  # the paper's episode cap: one segment per episode
 

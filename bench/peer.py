@@ -2,7 +2,7 @@
 
 Both run at once, side by side, each pinned to its own core (taskset) with one torch thread, on the same
 capture, seeds, hyperparameters and network, and both are evaluated with the project's protocol
-(facefind_common.evaluate.evaluate: 100 greedy episodes from the held-out starts, seed 1234) every 1000
+(facefind_common.rl.evaluate.evaluate: 100 greedy episodes from the held-out starts, seed 1234) every 1000
 updates until success >= 0.9. Printed: each side's updates, wall and CPU seconds to that level, and the
 ratio SB3 / facefind. CPU seconds are the figure that holds on a shared machine; the load average is
 printed beside them.
@@ -58,10 +58,10 @@ def sb3_side(dataset: str, seed: int, total_env_steps: int, threshold: float, lo
     from stable_baselines3 import DQN
     from stable_baselines3.common.callbacks import BaseCallback
 
-    import facefind_common.envs  # noqa: F401  (registers facefind/PtzReplay-v0)
-    from facefind_common.dqn import DQNConfig
-    from facefind_common.envs import make_replay_env
-    from facefind_common.evaluate import evaluate
+    import facefind_common.envs.env  # noqa: F401  (registers facefind/PtzReplay-v0)
+    from facefind_common.envs.env import make_replay_env
+    from facefind_common.rl.dqn import DQNConfig
+    from facefind_common.rl.evaluate import evaluate
 
     if loss == "mse":  # the paper's squared TD error, as facefind's default (SB3 hard-codes Huber)
         import stable_baselines3.dqn.dqn as sb3_dqn
@@ -71,7 +71,7 @@ def sb3_side(dataset: str, seed: int, total_env_steps: int, threshold: float, lo
 
         sb3_dqn.F = _MSE
     torch.set_num_threads(1)
-    from facefind_common.train import parse_overrides
+    from facefind_common.rl.train import parse_overrides
 
     cfg = DQNConfig(**parse_overrides(overrides))
     every = EVAL_SAMPLES // cfg.batch_size
@@ -116,7 +116,7 @@ def sb3_side(dataset: str, seed: int, total_env_steps: int, threshold: float, lo
 
 def facefind_cmd(dataset: str, seed: int, total_env_steps: int, threshold: float, loss: str, run_dir: Path,
                  overrides: list[str]):
-    from facefind_common.train import parse_overrides
+    from facefind_common.rl.train import parse_overrides
 
     every = EVAL_SAMPLES // parse_overrides(overrides).get("batch_size", 32)
     return [sys.executable, "-c", "from facefind_common.cli import main; raise SystemExit(main())", "train",
@@ -159,7 +159,7 @@ def main() -> None:
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     if args.dataset is None:
-        from facefind_common.train import default_capture
+        from facefind_common.rl.train import default_capture
 
         args.dataset = str(default_capture("ptz", (0,)))
     if args.sb3_only:

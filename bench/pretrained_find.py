@@ -3,7 +3,7 @@
     .venv/bin/python bench/pretrained_find.py [--finds 40] [--capture data/captures/ptz-<person 0>.mcap]
     .venv/bin/python bench/pretrained_find.py --noise 8 --variant 1    # the emulator's strongest noise, other light
 
-Starts the emulator with the pybullet scene (`services.ptz_bridge.simcam`, person 0, variant 0, 780x480,
+Starts the emulator with the pybullet scene (`services.camera_emulator`, person 0, variant 0, 780x480,
 sensor noise 1 (--variant, --noise), JPEG 90, VISCA over UDP and TCP), a Bridge acting with pretrained:ptz, and
 for each of `--finds` held-out start poses of the capture points the camera there from another controller
 (raw VISCA over TCP) and asks the bridge for one find (at most 20 steps). Prints the emulator's success and steps and,
@@ -28,15 +28,16 @@ sys.path.insert(0, str(REPO))
 
 
 def main() -> int:
-    from facefind_common import bus, visca
-    from facefind_common.envs import make_replay_env
-    from facefind_common.evaluate import evaluate
+    from facefind_common.camera import visca
+    from facefind_common.camera.driver import DriverConfig, PTZCamera
+    from facefind_common.camera.frames import Grabber
+    from facefind_common.envs.env import make_replay_env
+    from facefind_common.rl.evaluate import evaluate
     from facefind_common.rl.pretrained import greedy, load_network
-    from facefind_common.train import default_capture
-    from services.actor.actor import ActorConfig
+    from facefind_common.rl.train import default_capture
+    from facefind_common.runtime.actor import ActorConfig
+    from facefind_common.transport import bus
     from services.ptz_bridge.bridge import Bridge, CameraWorld, WorldConfig
-    from services.ptz_bridge.driver import DriverConfig, PTZCamera
-    from services.ptz_bridge.frames import Grabber
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--finds", type=int, default=40)
@@ -49,7 +50,7 @@ def main() -> int:
                           variants=[args.variant])
     starts = np.random.default_rng(1234).choice(env.start_ids("eval"), size=args.finds, replace=False)
     ref = evaluate(env, greedy(load_network(args.weights)), starts=starts)
-    cam = subprocess.Popen([sys.executable, "-m", "services.ptz_bridge.simcam", "--persons", "0", "--serial-port",
+    cam = subprocess.Popen([sys.executable, "-m", "services.camera_emulator", "--persons", "0", "--serial-port",
                             "-1", "--tcp-port", "0", "--udp-port", "0", "--http-port", "0", "--time-scale", "0.05",
                             "--jpeg-quality", "90", "--run-for", "600",
                             "--noise", str(args.noise), "--variant", str(args.variant)],

@@ -28,7 +28,7 @@ from pathlib import Path
 import msgpack
 import numpy as np
 
-from facefind_common.mcaplog import McapLogConfig, McapLogWriter
+from facefind_common.recording.mcaplog import McapLogConfig, McapLogWriter
 
 SCHEMAS = {"transition": {"type": "object"}, "stats": {"type": "object"}}
 
@@ -203,7 +203,7 @@ def _kind(topic: str) -> str:
 def recording_size(folder: Path) -> None:
     from collections import defaultdict
 
-    from facefind_common import mcaplog
+    from facefind_common.recording import mcaplog
 
     files = sorted(folder.glob("*.mcap"))
     if not files:
@@ -228,8 +228,8 @@ def recording_size(folder: Path) -> None:
 def mirror_formats(folder: Path) -> None:
     import cv2
 
-    from facefind_common import mcaplog, wire
-
+    from facefind_common.recording import mcaplog
+    from facefind_common.transport import wire
     frames = [np.asarray(f) for p in sorted(folder.glob("*.mcap")) for m in mcaplog.iter_messages(p)
               if m.schema_name == wire.Transitions.TYPE for f in wire.decode(m.data).frames]
     if not frames:

@@ -29,14 +29,14 @@ from pathlib import Path
 
 import numpy as np
 
-from facefind_common import bus, wire
+from facefind_common.transport import bus, wire
 
 REPO = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "PYTHONPATH": str(REPO), "PYTHONUNBUFFERED": "1"}
 
 COUNTER = textwrap.dedent("""
     import sys, threading, time, zenoh
-    from facefind_common import bus
+    from facefind_common.transport import bus
     n = 0
     def on(sample):
         global n
@@ -145,7 +145,7 @@ def main() -> None:
     p.add_argument("--switch-interval", type=float, default=None, help="the recorder's sys.setswitchinterval")
     args = p.parse_args()
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    router = subprocess.Popen([sys.executable, "-m", "facefind_common.bus", "router", "--listen", endpoint],
+    router = subprocess.Popen([sys.executable, "-m", "services.router", "--listen", endpoint],
                               stdout=subprocess.PIPE, text=True, cwd=REPO, env=ENV)
     try:
         assert "router listening" in router.stdout.readline()

@@ -13,9 +13,9 @@ import time
 import gymnasium as gym
 import numpy as np
 
-from facefind_common import dataset as ds
-from facefind_common.envs import make_replay_env
-from facefind_common.grid import arm_grid
+from facefind_common.core.grid import arm_grid
+from facefind_common.envs import dataset as ds
+from facefind_common.envs.env import make_replay_env
 
 
 def synthetic_arm_capture() -> ds.CaptureData:

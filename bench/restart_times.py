@@ -31,7 +31,7 @@ DRIVER = """
 import sys
 from pathlib import Path
 from facefind_common.ops.supervise import RestartPolicy
-from facefind_common.up import UpConfig, run
+from facefind_common.ops.up import UpConfig, run
 a = sys.argv[1:]
 sys.exit(run(UpConfig(rig="ptz", actors=1, env="replay", dataset=Path(a[0]), port=int(a[1]), run_dir=Path(a[2]),
                       camera_ports=(int(a[3]), int(a[4])), restart=RestartPolicy(backoff_initial_s=float(a[5])),
@@ -59,8 +59,7 @@ def pids(run_dir: Path) -> dict:
 def main() -> None:
     from netutil import free_port
 
-    from facefind_common import bus
-    from facefind_common.transport import auth
+    from facefind_common.transport import auth, bus
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--dataset", type=Path, default=None, help="ptz capture (default: a small synthetic one)")
@@ -72,7 +71,7 @@ def main() -> None:
     if dataset is None:
         from synthetic import centred_at, make_capture
 
-        from facefind_common.grid import ptz_grid
+        from facefind_common.core.grid import ptz_grid
 
         dataset = make_capture(tmp / "ptz-p0.mcap", ptz_grid(), centred_at((13, 20), scale=0.05))
     run_dir, port = tmp / "run", free_port()

@@ -26,7 +26,7 @@ from tqdm import tqdm
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from facefind_common.mdp import MAX_STEPS, DetectorConfig, FaceDetector, is_success  # noqa: E402
+from facefind_common.core.mdp import MAX_STEPS, DetectorConfig, FaceDetector, is_success  # noqa: E402
 from facefind_common.sim import ArmRig, ArmRigConfig, make_rig  # noqa: E402
 
 

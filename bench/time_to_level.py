@@ -49,7 +49,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from facefind_common.procs import Child  # noqa: E402
+from facefind_common.utils.procs import Child  # noqa: E402
 
 RIG = "arm"
 GRACE_S = 60.0  # up: start-up and the orderly stop (up gives its services 20 s) on top of the budget
@@ -315,7 +315,7 @@ def report(outcomes: list[Outcome], envs: list[str], seeds: list[int], level: fl
 
 
 def main() -> int:
-    from facefind_common.capture import CaptureSpec, parse_persons
+    from facefind_common.envs.capture import CaptureSpec, parse_persons
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--budget", type=float, default=3600.0, metavar="S", help="cap on each run, seconds")

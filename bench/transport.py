@@ -25,7 +25,7 @@
     .venv/bin/python bench/transport.py --only ingest --actors 1,2,4 --pace 0,20000,30000 --window 10
     .venv/bin/python bench/transport.py --only weights --versions 100
 
-The router is `python -m facefind_common.bus router` on a free 127.0.0.1 port, as `facefind up` starts it.
+The router is `python -m services.router` on a free 127.0.0.1 port, as `facefind up` starts it.
 The machine's load average is printed with each section: the figures are from a shared 2-core box.
 """
 
@@ -45,8 +45,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from facefind_common import bus, wire  # noqa: E402
-from facefind_common.procs import Child, service_argv  # noqa: E402
+from facefind_common.transport import bus, wire  # noqa: E402
+from facefind_common.utils.procs import Child, service_argv  # noqa: E402
 
 RIG = "arm"
 SEGMENT_STEPS = 20  # the paper's episode cap: one segment per episode
@@ -63,7 +63,7 @@ def free_port() -> int:
 
 def start_router(endpoint: str, log: Path, timeout: float = 20.0) -> Child:
     """The router as `facefind up` runs it; returns once it says it listens (or raises)."""
-    router = Child("router", service_argv("facefind_common.bus", "router", "--listen", endpoint), log)
+    router = Child("router", service_argv("services.router", "--listen", endpoint), log)
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if log.exists() and "router listening" in log.read_text(errors="replace"):
@@ -197,7 +197,7 @@ def ingest_ceiling(learner, seconds: float) -> tuple[float, float]:
 
 
 def run_ingest(endpoint: str, args) -> None:
-    from facefind_common.dqn import DQNConfig
+    from facefind_common.rl.dqn import DQNConfig
     from services.learner.learner import Learner, LearnerConfig
 
     print(f"\n(a) ingest: actors -> router -> Learner.drain() (Inbox + decode + add_segment), "
@@ -239,7 +239,7 @@ def _weights_actor(endpoint: str, step_ms: float, last_version: int, ready, stop
     """An actor's weights path: poll between steps, swap with Policy.load. Ends at last_version or max_s."""
     import torch
 
-    from services.actor.actor import Policy
+    from facefind_common.runtime.actor import Policy
 
     torch.set_num_threads(1)  # as ActorConfig.torch_threads
     policy = Policy()
@@ -261,7 +261,7 @@ def _weights_actor(endpoint: str, step_ms: float, last_version: int, ready, stop
 
 def bench_weights(session, endpoint: str, dtype: str, versions: int, warmup: int, period_ms: float,
                   step_ms: float) -> dict:
-    from facefind_common.dqn import DQNConfig, DQNLearner
+    from facefind_common.rl.dqn import DQNConfig, DQNLearner
 
     net = DQNLearner(DQNConfig()).online  # channels_last, exactly what Learner.publish_weights packs
     ctx = mp.get_context("spawn")

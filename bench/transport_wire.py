@@ -19,7 +19,7 @@ import time
 
 import numpy as np
 
-from facefind_common import bus, wire
+from facefind_common.transport import bus, wire
 
 
 def make_transitions(steps: int, seed: int = 0) -> wire.Transitions:

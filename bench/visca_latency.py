@@ -1,9 +1,9 @@
 """Control-step latency over emulated VISCA links, and how stale the MJPEG frames are after a move.
 
 One step is what the PTZ bridge does per DQN action: RelativePosition -> ACK -> completion -> the first
-MJPEG frame that shows the new pose -> Haar detection (facefind_common.mdp.FaceDetector). The emulator
-runs in its own process (python -m services.ptz_bridge.emulator) at time scale 1, so move times are the
-EVI-D70 row's (see facefind_common.visca.EVI_D70: the speed table is an assumption); the serial link is
+MJPEG frame that shows the new pose -> Haar detection (facefind_common.core.mdp.FaceDetector). The emulator
+runs in its own process (python -m facefind_common.camera.emulator) at time scale 1, so move times are the
+EVI-D70 row's (see facefind_common.camera.visca.EVI_D70: the speed table is an assumption); the serial link is
 serial-over-TCP paced at the baud rate (10 bits a byte, 1.04 ms at 9600), the UDP link is VISCA over IP.
 
 Frames are matched to poses with the pose stamp the emulator draws into its test pattern, so "stale" is
@@ -39,14 +39,14 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from facefind_common.mdp import FaceDetector  # noqa: E402
-from facefind_common.visca import EVI_D70, PAPER_LIMITS, ptz_action_units  # noqa: E402
-from services.ptz_bridge.driver import PTZCamera  # noqa: E402
-from services.ptz_bridge.emulator import read_pose_stamp  # noqa: E402
+from facefind_common.camera.driver import PTZCamera  # noqa: E402
+from facefind_common.camera.emulator import read_pose_stamp  # noqa: E402
+from facefind_common.camera.visca import EVI_D70, PAPER_LIMITS, ptz_action_units  # noqa: E402
+from facefind_common.core.mdp import FaceDetector  # noqa: E402
 
 
 def start_emulator(args) -> tuple[subprocess.Popen, dict]:
-    cmd = [sys.executable, "-m", "services.ptz_bridge.emulator", "--serial-port", "0", "--tcp-port", "-1",
+    cmd = [sys.executable, "-m", "facefind_common.camera.emulator", "--serial-port", "0", "--tcp-port", "-1",
            "--udp-port", "0", "--http-port", "0", "--time-scale", "1", "--baud", str(args.baud),
            "--fps", str(args.fps), "--scene", "face", "--size", args.size]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, cwd=Path(__file__).resolve().parents[1])

@@ -6,24 +6,13 @@ import argparse
 import sys
 from pathlib import Path
 
-from .ops import cliargs
-
-
-def epsilon_arg(text: str) -> str:
-    """argparse type of every --epsilon (actors, the bridge, `facefind up`): linear, apex or a number in [0, 1]."""
-    if text in ("apex", "linear"):
-        return text
-    try:
-        if 0.0 <= float(text) <= 1.0:
-            return text
-    except ValueError:
-        pass
-    raise argparse.ArgumentTypeError(f"must be apex, linear or a number in [0, 1], got {text!r}")
+from facefind_common.rl import args as rl_args
+from facefind_common.utils import cliargs
 
 
 def _capture(args) -> int:
-    from .capture import CaptureSpec, capture, coverage_table, parse_persons
-    from .dataset import load
+    from facefind_common.envs.capture import CaptureSpec, capture, coverage_table, parse_persons
+    from facefind_common.envs.dataset import load
 
     spec = CaptureSpec(rig=args.rig, persons=parse_persons(args.persons),
                        variants=tuple(int(v) for v in args.variants.split(",")), fine_tilt=args.fine_tilt,
@@ -38,8 +27,8 @@ def _capture(args) -> int:
 def _oracle(args) -> int:
     import numpy as np
 
-    from .envs import make_replay_env
-    from .oracle import histogram
+    from facefind_common.core.oracle import histogram
+    from facefind_common.envs.env import make_replay_env
 
     env = make_replay_env(args.dataset)
     w = env.world
@@ -57,7 +46,7 @@ def _oracle(args) -> int:
 
 
 def _up(args) -> int:
-    from .up import UpConfig, run
+    from facefind_common.ops.up import UpConfig, run
 
     cfg = UpConfig(rig=args.rig, actors=args.actors, env=args.env or ("mixed" if args.rig == "ptz" else "replay"),
                    persons=args.persons, eval_persons=args.eval_persons, port=args.port, run_dir=args.run_dir,
@@ -73,13 +62,14 @@ def _up(args) -> int:
 # Services also run as `facefind <service> ...`: the arguments go to the service unchanged.
 SERVICES = {"actor": "services.actor.__main__", "learner": "services.learner.learner",
             "recorder": "services.recorder.__main__", "bridge": "services.ptz_bridge.__main__",
-            "camera-emulator": "services.ptz_bridge.simcam", "router": "facefind_common.bus",
+            "camera-emulator": "services.camera_emulator.simcam", "router": "services.router.__main__",
             "liveview": "services.liveview.__main__"}
 
 
 def _alive(args) -> int:
     """Exit 0 when COMPONENT's liveliness token is on the network (compose healthchecks use this)."""
-    from . import bus
+    from facefind_common.transport import bus
+    from facefind_common.utils.net import socket_hostname
 
     component = socket_hostname() if args.component == "auto" else args.component
     with bus.open_session("client", connect=[args.connect], role="operator") as session:
@@ -91,7 +81,7 @@ def _alive(args) -> int:
 
 def _secrets_init(args) -> int:
     """Writes the bus credentials (one identity per role) and the router's auth + access-control config."""
-    from .transport.auth import SecretsError, init_secrets
+    from facefind_common.transport.auth import SecretsError, init_secrets
 
     try:
         written = init_secrets(args.dir, tls=args.tls, force=args.force, hosts=args.host)
@@ -99,17 +89,10 @@ def _secrets_init(args) -> int:
         print(f"facefind secrets init: error: {e}", file=sys.stderr)
         return 2
     print(f"facefind secrets init: {args.dir} ({len(written)} files written, 0600; existing credentials "
-          f"{'regenerated' if args.force else 'kept'})\n  router: python -m facefind_common.bus router -c "
+          f"{'regenerated' if args.force else 'kept'})\n  router: python -m services.router -c "
           f"{args.dir / 'router.json5'} --listen {'tls' if args.tls else 'tcp'}/127.0.0.1:7447\n"
           f"  services: FACEFIND_SECRETS={args.dir}")
     return 0
-
-
-def socket_hostname() -> str:
-    import re
-    import socket
-
-    return "actor-" + re.sub(r"[^A-Za-z0-9_.\-]", "-", socket.gethostname())[:50]
 
 
 def _checked_text(parse):
@@ -123,7 +106,7 @@ def _checked_text(parse):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from .rl.augment import augment_arg  # the generalisation flags (docs/generalisation.md)
+    from facefind_common.envs.augment import augment_arg  # the generalisation flags (docs/generalisation.md)
 
     p = cliargs.ArgumentParser(prog="facefind", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -143,7 +126,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.set_defaults(func=_capture)
 
     o = sub.add_parser("oracle", help="BFS optimal steps from every start of a capture")
-    o.add_argument("dataset", type=cliargs.capture_file)
+    o.add_argument("dataset", type=rl_args.capture_file)
     o.set_defaults(func=_oracle)
     u = sub.add_parser("up", help="start the whole system on loopback (the embedded default)")
     u.add_argument("--rig", choices=["arm", "ptz"], default="ptz")
@@ -166,19 +149,19 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("--no-auth", action="store_true",
                    help="debugging: a router without authentication or access control (default: credentials in "
                         "RUN/secrets, written on first use; docs/security.md)")
-    u.add_argument("--set", action="append", type=cliargs.dqn_override, metavar="KEY=VALUE",
+    u.add_argument("--set", action="append", type=rl_args.dqn_override, metavar="KEY=VALUE",
                    help="learner DQNConfig override")
-    u.add_argument("--dataset", type=cliargs.capture_file, default=None,
+    u.add_argument("--dataset", type=rl_args.capture_file, default=None,
                    help="capture for replay actors and the evaluator")
     u.add_argument("--eval-every", type=cliargs.positive_int, default=5000, help="evaluator: every this many updates")
-    u.add_argument("--epsilon", default="linear", type=epsilon_arg,
+    u.add_argument("--epsilon", default="linear", type=cliargs.epsilon_arg,
                    help="actors' exploration: linear (facefind train's schedule, sent by the learner; the default), "
                         "apex (the Ape-X extension: per-actor eps_i = 0.4^(1+7i/(N-1))) or a fixed number")
     u.add_argument("--seed", type=int, default=None,
                    help="seeds the learner (DQNConfig.seed) and the actors (each offsets it by its index); default 0")
     u.add_argument("--augment", type=_checked_text(augment_arg), default=None, metavar="KEY=VALUE,...",
                    help="replay actors: augment states (brightness, contrast, noise_std, blur_sigma, shift_pad)")
-    u.add_argument("--randomise", type=_checked_text(cliargs.randomise), default=None, metavar="KEY=VALUE,...",
+    u.add_argument("--randomise", type=_checked_text(rl_args.randomise), default=None, metavar="KEY=VALUE,...",
                    help="live-sim actors: per-episode domain randomisation (facefind_common/sim/randomise.py)")
     u.set_defaults(func=_up)
 
@@ -206,9 +189,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "and router are always in)")
     si.set_defaults(func=_secrets_init)
 
-    from .ops.status import add_status_parser
-    from .replaytool import add_inspect_parser, add_replay_parser
-    from .report import add_report_parser
+    from facefind_common.ops.replaytool import add_inspect_parser, add_replay_parser
+    from facefind_common.ops.status import add_status_parser
+    from facefind_common.report.figures import add_report_parser
 
     add_status_parser(sub)
     add_report_parser(sub)
@@ -218,7 +201,7 @@ def build_parser() -> argparse.ArgumentParser:
     t = sub.add_parser("train", help="single-process DQN training (the reference loop)")
     t.add_argument("--rig", choices=["arm", "ptz"], default="arm")
     t.add_argument("--env", choices=["replay", "sim"], default="replay", help="replay a capture or render live")
-    t.add_argument("--dataset", type=cliargs.capture_file, default=None,
+    t.add_argument("--dataset", type=rl_args.capture_file, default=None,
                    help="capture .mcap (default: captured on first use)")
     t.add_argument("--persons", type=cliargs.persons, default="0", help="training persons, e.g. 0-9")
     t.add_argument("--eval-persons", type=cliargs.persons, default=None,
@@ -228,24 +211,24 @@ def build_parser() -> argparse.ArgumentParser:
                    help="capture variants to train on, e.g. 0,1 (default: 0, or all the --dataset has)")
     t.add_argument("--eval-variant", type=cliargs.variants, default=None,
                    help="capture variant(s) to evaluate on (ptz: the paper's other image set, e.g. 1)")
-    t.add_argument("--eval-dataset", type=cliargs.capture_file, default=None,
+    t.add_argument("--eval-dataset", type=rl_args.capture_file, default=None,
                    help="capture to evaluate on (default: --dataset, else captured on first use)")
     t.add_argument("--augment", type=augment_arg, default=None, metavar="KEY=VALUE,...",
                    help="augment training states: brightness, contrast, noise_std, blur_sigma, shift_pad")
-    t.add_argument("--randomise", type=cliargs.randomise, default=None, metavar="KEY=VALUE,...",
+    t.add_argument("--randomise", type=rl_args.randomise, default=None, metavar="KEY=VALUE,...",
                    help="--env sim: per-episode domain randomisation (facefind_common/sim/randomise.py)")
-    t.add_argument("--init", type=cliargs.weights, default=None, metavar="WEIGHTS",
+    t.add_argument("--init", type=rl_args.weights, default=None, metavar="WEIGHTS",
                    help="fine-tune from a checkpoint (file or run folder) or pretrained:ptz")
     t.add_argument("--total-env-steps", type=cliargs.positive_int, default=None)
     t.add_argument("--until-success", type=cliargs.fraction, default=None,
                    help="stop once an eval reaches this success")
-    t.add_argument("--set", action="append", type=cliargs.dqn_override, metavar="KEY=VALUE",
+    t.add_argument("--set", action="append", type=rl_args.dqn_override, metavar="KEY=VALUE",
                    help="override a DQNConfig field")
     t.add_argument("--run-dir", type=cliargs.out_dir, default=None)
     t.add_argument("--device", default="cpu", help="torch device: cpu (default), cuda, cuda:N, mps")
-    t.add_argument("--resume", type=cliargs.train_run, default=None, metavar="RUN_DIR",
+    t.add_argument("--resume", type=rl_args.train_run, default=None, metavar="RUN_DIR",
                    help="continue a run from its checkpoint")
-    t.set_defaults(func=lambda a: __import__("facefind_common.train", fromlist=["run"]).run(a))
+    t.set_defaults(func=lambda a: __import__("facefind_common.rl.train", fromlist=["run"]).run(a))
     return p
 
 
@@ -265,7 +248,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _command(args) -> int:
-    from .dataset import DatasetError
+    from facefind_common.envs.dataset import DatasetError
 
     try:
         return int(args.func(args) or 0)
@@ -273,7 +256,7 @@ def _command(args) -> int:
         print(f"facefind {args.command}: error: {e}", file=sys.stderr)
         return 2
     except ValueError as e:
-        checkpoint = sys.modules.get("facefind_common.checkpoint")  # not imported: e cannot be its error
+        checkpoint = sys.modules.get("facefind_common.rl.checkpoint")  # not imported: e cannot be its error
         if checkpoint is None or not isinstance(e, checkpoint.CheckpointError):
             raise
         print(f"facefind {args.command}: error: {e}", file=sys.stderr)  # e.g. --init or --resume weights

@@ -9,7 +9,7 @@ import torch
 from netutil import free_port
 from synthetic import centred_at, make_capture
 
-from facefind_common.grid import ptz_grid
+from facefind_common.core.grid import ptz_grid
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -37,7 +37,7 @@ def router() -> Iterator[str]:
     another kind (authenticated, in-process) define their own `router`."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     env = {**os.environ, "PYTHONPATH": str(REPO), "PYTHONUNBUFFERED": "1", "FACEFIND_SECRETS": ""}
-    proc = subprocess.Popen([sys.executable, "-m", "facefind_common.bus", "router", "--listen", endpoint],
+    proc = subprocess.Popen([sys.executable, "-m", "services.router", "--listen", endpoint],
                             stdout=subprocess.PIPE, text=True, cwd=REPO, env=env)
     try:
         assert "router listening" in proc.stdout.readline()

@@ -2,15 +2,10 @@
 
 from __future__ import annotations
 
-import socket
 import time
 from collections.abc import Callable
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from facefind_common.utils.net import free_port  # noqa: F401 - the tests' one free_port
 
 
 def wait_until(condition: Callable[[], bool], timeout: float, what: str) -> None:

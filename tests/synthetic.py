@@ -7,9 +7,9 @@ from pathlib import Path
 
 import numpy as np
 
-from facefind_common import dataset
-from facefind_common.grid import Axis, PoseGrid
-from facefind_common.mdp import TAU
+from facefind_common.core.grid import Axis, PoseGrid
+from facefind_common.core.mdp import TAU
+from facefind_common.envs import dataset
 
 
 def small_arm_grid() -> PoseGrid:

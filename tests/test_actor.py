@@ -7,9 +7,9 @@ import pytest
 from netutil import free_port, wait_until
 from synthetic import centred_at, make_capture, small_ptz_grid
 
-from facefind_common import bus, wire
-from facefind_common.envs import make_replay_env
-from services.actor.actor import Actor, ActorConfig
+from facefind_common.envs.env import make_replay_env
+from facefind_common.runtime.actor import Actor, ActorConfig
+from facefind_common.transport import bus, wire
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -49,8 +49,8 @@ def test_policy_follows_a_dueling_learner_and_refuses_other_architectures():
     """`facefind up --set dueling=true`: the actors must act with the dueling head, not refuse it."""
     import torch
 
-    from facefind_common.network import QNetwork
-    from services.actor.actor import Policy
+    from facefind_common.rl.network import QNetwork
+    from facefind_common.runtime.actor import Policy
 
     torch.manual_seed(0)
     learner_net = QNetwork(dueling=True).eval()
@@ -76,8 +76,8 @@ def test_actor_pinned_to_a_checkpoint_acts_with_it_and_ignores_bus_weights(tmp_p
 
     import torch
 
-    from facefind_common import checkpoint
-    from facefind_common.dqn import DQNConfig, DQNLearner
+    from facefind_common.rl import checkpoint
+    from facefind_common.rl.dqn import DQNConfig, DQNLearner
 
     torch.manual_seed(3)
     cfg = DQNConfig(dueling=True)
@@ -155,9 +155,9 @@ def test_evaluator_keeps_the_best_evaluated_weights_across_a_restart(tmp_path):
 
     import torch
 
-    from facefind_common import checkpoint as ckpt
-    from facefind_common.dqn import DQNConfig, DQNLearner
-    from facefind_common.network import QNetwork
+    from facefind_common.rl import checkpoint as ckpt
+    from facefind_common.rl.dqn import DQNConfig, DQNLearner
+    from facefind_common.rl.network import QNetwork
     from services.actor.evaluator import Evaluator
 
     g = small_ptz_grid()
@@ -214,7 +214,7 @@ def test_actor_prints_a_progress_line_with_its_key_figures(tmp_path):
     weights version and, once the learner's Stats reach it, staleness (learner updates - weights version)."""
     import io
 
-    from facefind_common.network import QNetwork
+    from facefind_common.rl.network import QNetwork
 
     g = small_ptz_grid()
     path = make_capture(tmp_path / "ptz.mcap", g, centred_at((1, 1), scale=1.0))
@@ -251,7 +251,7 @@ def test_evaluator_prints_every_evaluation_and_what_it_waits_for(tmp_path):
     import io
     import threading
 
-    from facefind_common.network import QNetwork
+    from facefind_common.rl.network import QNetwork
     from services.actor.evaluator import Evaluator
 
     g = small_ptz_grid()

@@ -20,8 +20,8 @@ import torch
 import zenoh
 from netutil import free_port, wait_until
 
-from facefind_common import bus, cli, wire
-from facefind_common.transport import auth
+from facefind_common import cli
+from facefind_common.transport import auth, bus, wire
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -187,13 +187,13 @@ def test_a_rogue_with_actor_credentials_cannot_steer_anything(router):
 
 
 def test_router_command_reads_the_config_file_and_alive_logs_in_as_operator(secrets_dir, tmp_path):
-    """`python -m facefind_common.bus router -c router.json5` (what up runs, and the Compose stand-in behind
+    """`python -m services.router -c router.json5` (what up runs, and the Compose stand-in behind
     zenohd's flags) enforces the file's auth; `facefind alive` (Compose healthchecks) logs in as operator."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    missing = subprocess.run([sys.executable, "-m", "facefind_common.bus", "router", "--listen", endpoint,
+    missing = subprocess.run([sys.executable, "-m", "services.router", "--listen", endpoint,
                               "-c", str(tmp_path / "nope.json5")], capture_output=True, text=True, timeout=60)
     assert missing.returncode == 2 and "no such file" in missing.stderr
-    router = subprocess.Popen([sys.executable, "-m", "facefind_common.bus", "router", "--listen", endpoint,
+    router = subprocess.Popen([sys.executable, "-m", "services.router", "--listen", endpoint,
                                "-c", str(secrets_dir / "router.json5")], stdout=subprocess.PIPE, text=True)
     try:
         assert "with auth and access control" in router.stdout.readline()

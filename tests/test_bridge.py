@@ -25,17 +25,18 @@ import pytest
 import torch
 from netutil import free_port, wait_until
 
-from facefind_common import bus, visca, wire
-from facefind_common.envs import make_replay_env, make_sim_env
-from facefind_common.mdp import TAU
-from facefind_common.network import QNetwork
-from services.actor.actor import ActorConfig, Policy
+from facefind_common.camera import emulator as emu_mod
+from facefind_common.camera import visca
+from facefind_common.camera.driver import DriverConfig, PTZCamera
+from facefind_common.camera.frames import Grabber
+from facefind_common.core.mdp import TAU
+from facefind_common.envs.env import make_replay_env, make_sim_env
+from facefind_common.rl.network import QNetwork
+from facefind_common.runtime.actor import ActorConfig, Policy
+from facefind_common.transport import bus, wire
+from services.camera_emulator.simcam import SimFrames
 from services.ptz_bridge import __main__ as cli
-from services.ptz_bridge import emulator as emu_mod
 from services.ptz_bridge.bridge import Bridge, CameraWorld, WorldConfig, find_key, run_episode
-from services.ptz_bridge.driver import DriverConfig, PTZCamera
-from services.ptz_bridge.frames import Grabber
-from services.ptz_bridge.simcam import SimFrames
 
 REPO = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.timeout(90)
@@ -54,12 +55,12 @@ FAST = DriverConfig(ack_timeout_s=0.5, udp_retry_s=0.1, udp_retries=3, completio
 
 
 class SimCam:
-    """`python -m services.ptz_bridge.simcam` in its own process, as `facefind up` runs it: pybullet holds the
+    """`python -m services.camera_emulator` in its own process, as `facefind up` runs it: pybullet holds the
     GIL while it renders, so in-process it would starve the bridge's grabber thread (stale frames)."""
 
     def __init__(self):
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "services.ptz_bridge.simcam", "--persons", "0", "--serial-port", "-1",
+            [sys.executable, "-m", "services.camera_emulator", "--persons", "0", "--serial-port", "-1",
              "--tcp-port", "0", "--udp-port", "0", "--http-port", "0", "--size", f"{WIDTH}x{HEIGHT}",
              "--time-scale", "0.05", "--jpeg-quality", "90", "--run-for", "300"],
             cwd=REPO, stdout=subprocess.PIPE, text=True)

@@ -17,13 +17,13 @@ import numpy as np
 import pytest
 from netutil import free_port, wait_until
 
-from facefind_common import bus, wire
-from facefind_common.ops.progress import ProgressLine
-from services.actor.actor import ActorConfig
+from facefind_common.camera.driver import DriverConfig, PTZCamera
+from facefind_common.camera.emulator import CameraEmulator, EmulatorConfig, read_pose_stamp
+from facefind_common.camera.frames import FreshConfig, Grabber, GrabberConfig
+from facefind_common.runtime.actor import ActorConfig
+from facefind_common.transport import bus, wire
+from facefind_common.utils.progress import ProgressLine
 from services.ptz_bridge.bridge import Bridge, BridgeConfig, CameraStuck, CameraWorld, WorldConfig, run_episode
-from services.ptz_bridge.driver import DriverConfig, PTZCamera
-from services.ptz_bridge.emulator import CameraEmulator, EmulatorConfig, read_pose_stamp
-from services.ptz_bridge.frames import FreshConfig, Grabber, GrabberConfig
 
 pytestmark = pytest.mark.timeout(60)
 

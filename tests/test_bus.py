@@ -21,8 +21,8 @@ import pytest
 import torch
 import zenoh
 
-from facefind_common import bus
-from facefind_common.wire import Control, DecodeCounter, Transitions, Weights
+from facefind_common.transport import bus
+from facefind_common.transport.wire import Control, DecodeCounter, Transitions, Weights
 
 REPO = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.timeout(60)
@@ -268,7 +268,7 @@ def test_membership_join_history_and_leave(router, endpoint):
 
 _ACTOR = textwrap.dedent("""
     import sys, time
-    from facefind_common import bus
+    from facefind_common.transport import bus
     session = bus.open_session("client", connect=[sys.argv[1]])
     token = bus.declare_alive(session, "arm", "actor-7")
     print("ready", flush=True)
@@ -313,7 +313,7 @@ def test_a_process_using_every_helper_exits_without_closing(endpoint, router):
     session is closed; the helpers here must not."""
     script = textwrap.dedent("""
         import sys
-        from facefind_common import bus, wire
+        from facefind_common.transport import bus, wire
         s = bus.open_session("client", connect=[sys.argv[1]])
         inbox = bus.Inbox(s, bus.transitions_key("arm"))
         members = bus.Membership(s, "arm")
@@ -328,7 +328,7 @@ def test_a_process_using_every_helper_exits_without_closing(endpoint, router):
 
 
 def test_router_cli(endpoint):
-    proc = subprocess.Popen([sys.executable, "-m", "facefind_common.bus", "router", "--listen", endpoint],
+    proc = subprocess.Popen([sys.executable, "-m", "services.router", "--listen", endpoint],
                             stdout=subprocess.PIPE, text=True, cwd=REPO,
                             env={**os.environ, "PYTHONPATH": str(REPO)})
     try:

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from facefind_common import checkpoint as ckpt
-from facefind_common.dqn import DQNConfig, DQNLearner
-from facefind_common.network import QNetwork
-from facefind_common.replay import Batch
+from facefind_common.rl import checkpoint as ckpt
+from facefind_common.rl.dqn import DQNConfig, DQNLearner
+from facefind_common.rl.network import QNetwork
+from facefind_common.rl.replay_memory import Batch
 
 
 def batch(seed: int) -> Batch:
@@ -192,8 +192,8 @@ def test_sigkill_during_back_to_back_writes_never_leaves_a_broken_checkpoint(tmp
     script = f"""
 import numpy as np, sys
 sys.path.insert(0, {str(__import__('pathlib').Path(__file__).resolve().parents[1])!r})
-from facefind_common import checkpoint as ckpt
-from facefind_common.dqn import DQNConfig, DQNLearner
+from facefind_common.rl import checkpoint as ckpt
+from facefind_common.rl.dqn import DQNConfig, DQNLearner
 cfg = DQNConfig(target_update_period=2)
 learner, n = DQNLearner(cfg), 0
 while True:

@@ -16,7 +16,7 @@ import pytest
 from synthetic import centred_at, make_capture, small_ptz_grid
 
 from facefind_common import cli
-from facefind_common.ops import cliargs
+from facefind_common.utils import cliargs
 
 pytestmark = pytest.mark.timeout(120)
 ROOT = Path(__file__).resolve().parents[1]
@@ -122,7 +122,7 @@ ROWS = [
 @pytest.mark.parametrize("argv, names", ROWS, ids=[" ".join(a) for a, _ in ROWS])
 def test_a_bad_argument_is_one_line_and_exit_2(argv, names, files, capsys, monkeypatch):
     import services.ptz_bridge.__main__ as bridge_main
-    from facefind_common import bus
+    from facefind_common.transport import bus
 
     def refuse(*args, **kwargs):
         raise AssertionError("a session or camera was opened before the bad argument was refused")
@@ -155,7 +155,7 @@ def test_good_arguments_still_parse(files):
     assert a.dataset == files["capture"]
     # a recording cut short (a killed recorder) is still a recording: the readers recover what it holds
     assert p.parse_args(["report", str(files["cut"])]).run == files["cut"]
-    from services.actor.actor import parse_args
+    from facefind_common.runtime.actor import parse_args
 
     cfg, _ = parse_args(["--connect", "tcp/[::1]:7447", "--connect", "tls/router.example:7447",
                          "--persons", "0,23", "--progress-every", "5"])
@@ -176,7 +176,7 @@ def test_endpoints_we_accept_zenoh_accepts():
 
 
 def test_person_ids_match_the_sim():
-    from facefind_common.capture import parse_persons
+    from facefind_common.envs.capture import parse_persons
     from facefind_common.sim.persons import N_PERSONS
 
     assert cliargs.N_PERSONS == N_PERSONS

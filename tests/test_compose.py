@@ -20,11 +20,11 @@ from compose_real.override import Ports, dump_yaml, host_network_override, load_
 from netutil import free_port
 from synthetic import centred_at, make_capture
 
-from facefind_common import bus
-from facefind_common.capture import CaptureSpec
-from facefind_common.dataset import params_hash
-from facefind_common.grid import ptz_grid
-from facefind_common.procs import Child, stop_all
+from facefind_common.core.grid import ptz_grid
+from facefind_common.envs.capture import CaptureSpec
+from facefind_common.envs.dataset import params_hash
+from facefind_common.transport import bus
+from facefind_common.utils.procs import Child, stop_all
 
 ROOT = Path(__file__).resolve().parent.parent
 SCHEMA = ROOT.parent / "shared" / "compose-spec.json"
@@ -92,7 +92,7 @@ def test_router_is_published_on_loopback_unless_asked():
 
 def test_rendering_services_yield_the_cpu_as_up_nices_them():
     """The services `facefind up` starts niced get a low CPU weight in Compose; the learner keeps the default."""
-    from facefind_common.up import UpConfig, background_services
+    from facefind_common.ops.up import UpConfig, background_services
 
     services = load(ROOT / "compose.yaml")["services"]
     assert background_services(UpConfig(rig="ptz", env="mixed", actors=2)) == {"actor-1", "camera-emulator", "bridge"}

@@ -10,9 +10,9 @@ import time
 import pytest
 from netutil import free_port
 
-from facefind_common import bus, wire
-from facefind_common import checkpoint as ckpt
-from facefind_common.procs import Child, service_argv, stop_all
+from facefind_common.rl import checkpoint as ckpt
+from facefind_common.transport import bus, wire
+from facefind_common.utils.procs import Child, service_argv, stop_all
 
 pytestmark = pytest.mark.timeout(280)
 
@@ -48,7 +48,7 @@ def test_router_learner_two_actors_learn_and_survive_kills(tmp_path):
         return c
 
     try:
-        start("router", "facefind_common.bus", "router", "--listen", endpoint)
+        start("router", "services.router", "--listen", endpoint)
         with bus.open_session("client", connect=[endpoint], connect_timeout_s=20) as session:
             members = bus.Membership(session, "arm")
             evals = bus.Inbox(session, bus.eval_key("arm"), expect=wire.EvalResult)

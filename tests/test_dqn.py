@@ -8,9 +8,9 @@ import pytest
 import torch
 from gymnasium.utils.env_checker import check_env
 
-from facefind_common import testenv
-from facefind_common.checkpoint import CheckpointError
-from facefind_common.dqn import (
+from facefind_common.envs import testenv
+from facefind_common.rl.checkpoint import CheckpointError
+from facefind_common.rl.dqn import (
     DQNConfig,
     DQNLearner,
     apex_epsilon,
@@ -18,7 +18,7 @@ from facefind_common.dqn import (
     make_replay,
     train,
 )
-from facefind_common.replay import Batch, Segment
+from facefind_common.rl.replay_memory import Batch, Segment
 
 GAMMA = 0.9
 TARGET_ROW = torch.tensor([0.1, 0.5, -0.2, 0.0, 0.0, 0.0, 0.0, 0.3])  # Q_target(s', .) for every s'
@@ -247,7 +247,7 @@ def test_stop_ends_the_run_early_with_a_final_eval_and_checkpoint(tmp_path):
 def test_best_evaluation_weights_are_kept_beside_the_latest(tmp_path):
     """The curves are not monotone: checkpoint/best holds the weights of the best eval (success, then steps),
     also across a resume, and `--weights` can load it."""
-    from facefind_common import checkpoint as ckpt
+    from facefind_common.rl import checkpoint as ckpt
 
     env = gym.make(testenv.ENV_ID)
     scores = [0.2, 0.9] + [0.5] * 40
@@ -343,7 +343,7 @@ def test_fused_adam_is_the_same_update_as_foreach_adam(tmp_path):
         torch.testing.assert_close(v, w, rtol=1e-4, atol=1e-6, msg=k)
     # a checkpoint of either kernel resumes under the other (the live config picks the kernel), and the
     # channels_last conv weights get their Adam state in their own layout, so the next step agrees too
-    from facefind_common import checkpoint as ckpt
+    from facefind_common.rl import checkpoint as ckpt
 
     ckpt.save(tmp_path, fused, DQNConfig().to_dict(), {"env_steps": 0, "episodes": 0}, np.random.default_rng(0))
     resumed = DQNLearner(DQNConfig(fused_adam=False))
@@ -371,7 +371,7 @@ def test_speed_flags_may_change_on_resume_but_the_batch_may_not(tmp_path):
     assert second.learner.updates > first.learner.updates
     assert second.learner.online.features[2].weight.is_contiguous(memory_format=torch.channels_last)
     # the resumed learner started from the bf16 run's weights: same values before its own updates
-    from facefind_common import checkpoint as ckpt
+    from facefind_common.rl import checkpoint as ckpt
 
     resumed = DQNLearner(dataclasses.replace(plain, total_env_steps=60))
     first_only = tmp_path / "first"
@@ -419,9 +419,9 @@ def _missing_device() -> str:
 def test_an_unavailable_device_is_refused_with_exit_2(capsys):
     import argparse
 
-    from facefind_common import train as train_cli
-    from facefind_common.dqn import DeviceUnavailable, resolve_device
-    from services.actor.actor import parse_args as actor_args
+    from facefind_common.rl import train as train_cli
+    from facefind_common.rl.dqn import DeviceUnavailable, resolve_device
+    from facefind_common.runtime.actor import parse_args as actor_args
     from services.learner.learner import parse_args
 
     missing = _missing_device()
@@ -443,8 +443,8 @@ def test_an_unavailable_device_is_refused_with_exit_2(capsys):
 
 
 def test_bf16_auto_resolves_by_the_machine_and_an_explicit_choice_wins():
-    from facefind_common.dqn import native_bf16
-    from facefind_common.train import parse_overrides
+    from facefind_common.rl.dqn import native_bf16
+    from facefind_common.rl.train import parse_overrides
 
     cpu = torch.device("cpu")
     assert DQNConfig().bf16 is None and DQNLearner(DQNConfig()).bf16 == native_bf16(cpu)

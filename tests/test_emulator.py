@@ -14,9 +14,9 @@ import cv2
 import numpy as np
 import pytest
 
-from facefind_common import visca as v
-from services.ptz_bridge import emulator as emu_mod
-from services.ptz_bridge.emulator import CameraEmulator, EmulatorConfig, read_pose_stamp, stamp_pose
+from facefind_common.camera import emulator as emu_mod
+from facefind_common.camera import visca as v
+from facefind_common.camera.emulator import CameraEmulator, EmulatorConfig, read_pose_stamp, stamp_pose
 
 H = bytes.fromhex
 SCALE = 0.05  # moves run 20x faster than on the camera

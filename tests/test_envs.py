@@ -4,9 +4,9 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 from synthetic import centred_at, make_capture, small_arm_grid, small_ptz_grid
 
-from facefind_common import dataset as ds
-from facefind_common import oracle
-from facefind_common.envs import is_eval_start, make_replay_env
+from facefind_common.core import oracle
+from facefind_common.envs import dataset as ds
+from facefind_common.envs.env import is_eval_start, make_replay_env
 
 
 @pytest.fixture(scope="module")
@@ -147,7 +147,7 @@ def test_malformed_and_mismatched_datasets_are_refused(tmp_path, arm_capture):
     with pytest.raises(ds.DatasetError, match="no such"):
         ds.load(tmp_path / "missing.mcap")
     # A grid whose tilt step (0.03 rad) does not fit the PTZ actions (pi/75 = 0.0419 rad).
-    from facefind_common.grid import Axis, PoseGrid
+    from facefind_common.core.grid import Axis, PoseGrid
 
     odd = PoseGrid("ptz", (Axis("pan", 0, 0.0419, 5, "rad"), Axis("tilt", 0, 0.03, 5, "rad")))
     path = make_capture(tmp_path / "odd.mcap", odd, lambda idx, s: None)
@@ -165,7 +165,7 @@ def test_load_cache_matches_mcap(arm_capture):
 
 
 def test_capture_reuses_a_file_with_the_same_parameters_and_refuses_others(tmp_path):
-    from facefind_common.capture import CaptureSpec, capture, parse_persons
+    from facefind_common.envs.capture import CaptureSpec, capture, parse_persons
 
     spec = CaptureSpec(rig="ptz", persons=(0,))
     out = tmp_path / "ptz.mcap"

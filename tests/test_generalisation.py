@@ -13,10 +13,10 @@ import torch
 from netutil import free_port
 from synthetic import centred_at, make_capture, small_ptz_grid
 
-from facefind_common import dataset as ds
-from facefind_common.envs import make_replay_env, make_sim_env
+from facefind_common.envs import dataset as ds
+from facefind_common.envs.augment import AugmentConfig, AugmentedObservations, Draw, augment
+from facefind_common.envs.env import make_replay_env, make_sim_env
 from facefind_common.rl import pretrained
-from facefind_common.rl.augment import AugmentConfig, AugmentedObservations, Draw, augment
 from facefind_common.rl.pretrained import greedy, load_network, resolve_weights
 from facefind_common.sim import randomise as rnd
 
@@ -39,9 +39,10 @@ def test_replay_env_selects_scenes_by_variant_and_names_what_is_missing(two_vari
 
 
 def test_up_passes_eval_variant_to_the_evaluator_which_labels_its_results(two_variant_capture, tmp_path):
-    from facefind_common import bus, report, wire
-    from facefind_common.up import UpConfig, commands
-    from services.actor.actor import build_env, parse_args
+    from facefind_common.ops.up import UpConfig, commands
+    from facefind_common.report import figures as report
+    from facefind_common.runtime.actor import build_env, parse_args
+    from facefind_common.transport import bus, wire
     from services.actor.evaluator import Evaluator
 
     argv = commands(UpConfig(rig="ptz", eval_persons="1", eval_variant="1"), tmp_path, two_variant_capture)["evaluator"]
@@ -66,7 +67,7 @@ def test_up_passes_eval_variant_to_the_evaluator_which_labels_its_results(two_va
 
 
 def test_train_evaluates_on_the_other_variant_and_records_it(two_variant_capture, tmp_path):
-    from facefind_common import train
+    from facefind_common.rl import train
 
     args = Namespace(set=["learning_starts=60", "eval_every_updates=100", "progress_every_steps=100", "bf16=auto"],
                      total_env_steps=160, resume=None, run_dir=tmp_path / "run", persons="0", eval_persons=None,
@@ -76,13 +77,13 @@ def test_train_evaluates_on_the_other_variant_and_records_it(two_variant_capture
     assert train.run(args) == 0
     config = json.loads((tmp_path / "run" / "config.json").read_text())
     env_desc = config["env"]
-    from facefind_common.dqn import native_bf16
+    from facefind_common.rl.dqn import native_bf16
 
     # bf16=auto is stored as null; what it resolved to on this machine is recorded beside it
     assert config["dqn"]["bf16"] is None
     assert config["precision"] == ("bf16" if native_bf16(torch.device("cpu")) else "fp32")
     assert (env_desc["variants"], env_desc["eval_variants"], env_desc["augment"]["brightness"]) == ([0], [1], 10)
-    from facefind_common.report import merge, read_file
+    from facefind_common.report.figures import merge, read_file
 
     files = [read_file(p) for p in sorted((tmp_path / "run").glob("recording*.mcap"))]
     assert files, "train wrote no recording"
@@ -219,7 +220,7 @@ def test_more_persons_leave_the_original_24_unchanged_and_reserve_test_faces():
 @pytest.fixture(scope="module")
 def full_arm_capture(tmp_path_factory):
     """A synthetic capture on the real arm grid (21 x 5 x 65), for the arm weights' episode."""
-    from facefind_common.grid import arm_grid
+    from facefind_common.core.grid import arm_grid
 
     return make_capture(tmp_path_factory.mktemp("armcap") / "arm-p0.mcap", arm_grid(), centred_at((10, 2, 32)))
 
@@ -245,11 +246,11 @@ def test_pretrained_weights_load_and_run_one_greedy_episode(rig, request):
 
 
 def test_pretrained_weights_reach_actors_and_train_init():
-    from facefind_common import train
-    from facefind_common.dqn import DQNConfig
-    from facefind_common.dqn import train as dqn_train
-    from facefind_common.testenv import CorridorEnv
-    from services.actor.actor import Policy
+    from facefind_common.envs.testenv import CorridorEnv
+    from facefind_common.rl import train
+    from facefind_common.rl.dqn import DQNConfig
+    from facefind_common.rl.dqn import train as dqn_train
+    from facefind_common.runtime.actor import Policy
 
     policy = Policy()
     policy.load_file("pretrained:ptz")
@@ -261,7 +262,7 @@ def test_pretrained_weights_reach_actors_and_train_init():
 
 
 def test_actors_take_augment_and_randomise_flags(two_variant_capture):
-    from services.actor.actor import build_env, parse_args
+    from facefind_common.runtime.actor import build_env, parse_args
 
     _, args = parse_args(["--rig", "ptz", "--augment", "brightness=10,shift_pad=2", "--randomise", "light_deg=20"])
     assert args.augment == AugmentConfig(brightness=10, shift_pad=2) and args.randomise.light_deg == 20

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from netutil import free_port
 
-from facefind_common import bus, wire
-from facefind_common.dqn import DQNConfig, linear_epsilon
-from services.actor.actor import ActorConfig, Policy, epsilon_for
+from facefind_common.rl.dqn import DQNConfig, linear_epsilon
+from facefind_common.runtime.actor import ActorConfig, Policy, epsilon_for
+from facefind_common.transport import bus, wire
 from services.learner.learner import Learner, LearnerConfig
 
 pytestmark = pytest.mark.timeout(60)
@@ -51,7 +51,7 @@ def test_weights_carry_the_learners_epsilon_and_linear_actors_follow_it(tmp_path
 def test_weights_without_a_schedule_fall_back_to_trains_default_by_version():
     """Weights from a file (--weights) carry no epsilon: the default schedule at the env steps that many
     updates stand for in facefind train (learning_starts first, then one update per step)."""
-    from facefind_common.network import QNetwork
+    from facefind_common.rl.network import QNetwork
 
     d = DQNConfig()
     policy = Policy()
@@ -62,7 +62,7 @@ def test_weights_without_a_schedule_fall_back_to_trains_default_by_version():
 def test_learner_checkpoints_by_time_in_the_background_and_prints_its_progress(tmp_path, capsys):
     """--checkpoint-every-s writes checkpoints while it learns (on the writer thread), --progress-every
     prints one line with the figures an operator needs; a restarted learner resumes from the newest."""
-    from facefind_common import checkpoint as ckpt
+    from facefind_common.rl import checkpoint as ckpt
 
     dqn = DQNConfig(learning_starts=40, torch_threads=1)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -102,8 +102,8 @@ def test_learner_checkpoint_flags():
 def test_learner_resumes_a_checkpoint_from_older_defaults_as_it_was_unless_its_command_line_says(tmp_path):
     import torch
 
-    from facefind_common import checkpoint as ckpt
-    from facefind_common.dqn import DQNLearner
+    from facefind_common.rl import checkpoint as ckpt
+    from facefind_common.rl.dqn import DQNLearner
     from services.learner.learner import parse_args
 
     old = DQNConfig(target_update_period=500, double_dqn=False, batch_size=64)  # not today's defaults

@@ -22,8 +22,8 @@ import numpy as np
 import pytest
 from netutil import free_port
 
-from facefind_common import bus, wire
-from facefind_common.mdp import TAU
+from facefind_common.core.mdp import TAU
+from facefind_common.transport import bus, wire
 from services.liveview.liveview import FramePacer, centring_ratio
 
 REPO = Path(__file__).resolve().parents[1]
@@ -73,7 +73,7 @@ def feed(endpoint: str, stop: threading.Event) -> None:
     and weights (version 7), until `stop` (at most 90 s)."""
     import torch
 
-    from facefind_common.network import QNetwork
+    from facefind_common.rl.network import QNetwork
 
     torch.manual_seed(0)
     weights = wire.Weights.from_state_dict(QNetwork().state_dict(), version=7, run="test")
@@ -191,7 +191,7 @@ def _topics(node) -> Iterator[str]:
 def test_up_and_compose_start_the_live_view(tmp_path):
     import yaml
 
-    from facefind_common.up import UpConfig, commands
+    from facefind_common.ops.up import UpConfig, commands
     from services.liveview.liveview import parse_args
 
     argv = commands(UpConfig(port=7500), tmp_path)["liveview"]

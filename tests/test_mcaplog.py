@@ -23,8 +23,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from mcap.reader import make_reader
 
-from facefind_common import mcaplog
-from facefind_common.mcaplog import McapLogConfig, McapLogWriter
+from facefind_common.recording import mcaplog
+from facefind_common.recording.mcaplog import McapLogConfig, McapLogWriter
 
 SCHEMAS = {
     "transition": {"title": "transition", "type": "object", "required": ["t", "v", "ts"]},
@@ -162,7 +162,7 @@ def test_iter_messages_filters_topics_and_time(tmp_path):
 CHILD = textwrap.dedent(
     """
     import sys, msgpack
-    from facefind_common.mcaplog import McapLogWriter, McapLogConfig
+    from facefind_common.recording.mcaplog import McapLogWriter, McapLogConfig
     w = McapLogWriter(sys.argv[1], {"seq": {"type": "object"}}, McapLogConfig(flush_interval_s=0.2))
     i, reported = 0, 0
     while True:  # ends by SIGKILL from the test (or when the parent's pipe closes)
@@ -434,7 +434,7 @@ def test_protobuf_messages_keep_their_schema_beside_a_json_one_of_the_same_name(
     and recover() keeps both."""
     from foxglove.messages import CompressedImage, Timestamp
 
-    from facefind_common.tools.foxglove_mirror import protobuf_schema
+    from facefind_common.recording.foxglove_mirror import protobuf_schema
 
     name, descriptor = protobuf_schema(CompressedImage)
     assert name == mcaplog.FOXGLOVE_COMPRESSED_IMAGE and descriptor == CompressedImage.get_schema().data

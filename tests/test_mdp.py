@@ -3,8 +3,8 @@ import math
 import numpy as np
 import pytest
 
-from facefind_common import mdp
-from facefind_common.grid import SnapError, arm_grid, ptz_grid
+from facefind_common.core import mdp
+from facefind_common.core.grid import SnapError, arm_grid, ptz_grid
 
 
 def test_reward_at_tau_exactly_just_above_and_out_of_range():
@@ -66,7 +66,7 @@ def test_neighbour_table_marks_out_of_range():
 
 
 def test_a_grid_whose_step_does_not_fit_the_actions_is_refused():
-    from facefind_common.grid import Axis, PoseGrid
+    from facefind_common.core.grid import Axis, PoseGrid
 
     g = PoseGrid("arm", (Axis("y", 0, 0.03, 5, "m"), Axis("z", 0, 0.05, 3, "m"), Axis("theta", 0, 0.05, 5, "rad")))
     with pytest.raises(SnapError, match="does not fit whole grid steps"):

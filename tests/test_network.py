@@ -1,8 +1,8 @@
 import pytest
 import torch
 
-from facefind_common import network
-from facefind_common.network import ConvReLU, QNetwork, _conv1_as_2x2, fingerprint, frames_nchw, space_to_depth
+from facefind_common.rl import network
+from facefind_common.rl.network import ConvReLU, QNetwork, _conv1_as_2x2, fingerprint, frames_nchw, space_to_depth
 
 
 def conv_params(c_in, c_out, k):

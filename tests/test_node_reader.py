@@ -14,9 +14,9 @@ import msgpack
 import numpy as np
 import pytest
 
-from facefind_common import mcaplog, wire
-from facefind_common.mcaplog import McapLogConfig, McapLogWriter
-from facefind_common.tools import foxglove_mirror
+from facefind_common.recording import foxglove_mirror, mcaplog
+from facefind_common.recording.mcaplog import McapLogConfig, McapLogWriter
+from facefind_common.transport import wire
 
 NODE_DIR = Path(__file__).resolve().parent / "node"
 NODE = shutil.which("node")

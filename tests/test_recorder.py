@@ -29,8 +29,10 @@ import pytest
 from foxglove.messages import CompressedImage, Timestamp
 from mcap.reader import make_reader
 
-from facefind_common import bus, mcaplog, replaytool, wire
-from facefind_common.tools import foxglove_mirror as liveview  # the live view's topics and messages
+from facefind_common.ops import replaytool
+from facefind_common.recording import foxglove_mirror as liveview  # the live view's topics and messages
+from facefind_common.recording import mcaplog
+from facefind_common.transport import bus, wire
 
 REPO = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "PYTHONPATH": str(REPO), "PYTHONUNBUFFERED": "1"}
@@ -74,7 +76,7 @@ def segment(rng: np.random.Generator, rig: str, actor: str, episode: int, t: int
 # A publisher process: known Transitions, Stats and EpisodeStats; what it sent (in order) goes to a file.
 PUBLISHER = textwrap.dedent("""
     import sys, msgpack, numpy as np
-    from facefind_common import bus, wire
+    from facefind_common.transport import bus, wire
     endpoint, rig, actor, n, dump = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4]), sys.argv[5]
     rng = np.random.default_rng(len(actor) * 1000 + ord(actor[-1]))
     with bus.open_session("client", connect=[endpoint]) as s:

@@ -3,7 +3,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from facefind_common.replay import ReplayBuffer, Segment, SegmentBuilder, SegmentError, SumTree
+from facefind_common.rl.replay_memory import ReplayBuffer, Segment, SegmentBuilder, SegmentError, SumTree
 
 
 def tagged_segment(seg_id: int, t: int, end: str = "terminated", shape=(84, 84)) -> Segment:

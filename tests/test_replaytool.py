@@ -21,8 +21,10 @@ import zenoh
 from netutil import free_port
 from PIL import Image
 
-from facefind_common import bus, mcaplog, replaytool, wire
-from facefind_common.mcaplog import LoggedMessage, McapLogWriter
+from facefind_common.ops import replaytool
+from facefind_common.recording import mcaplog
+from facefind_common.recording.mcaplog import LoggedMessage, McapLogWriter
+from facefind_common.transport import bus, wire
 
 pytestmark = pytest.mark.timeout(90)
 BASE_NS = 1_600_000_000_000_000_000  # in the past: the writer's closing drops record comes last

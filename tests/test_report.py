@@ -14,8 +14,11 @@ import numpy as np
 import pytest
 from matplotlib.image import imread
 
-from facefind_common import mcaplog, report, wire
-from facefind_common.mcaplog import McapLogConfig, McapLogWriter
+from facefind_common.core.mdp import short_action_label
+from facefind_common.recording import mcaplog
+from facefind_common.recording.mcaplog import McapLogConfig, McapLogWriter
+from facefind_common.report import figures as report
+from facefind_common.transport import wire
 
 BASE_NS = 1_700_000_000 * 10**9
 SECOND = 10**9
@@ -354,8 +357,8 @@ def test_episode_segments_join_and_faces_are_drawn(tmp_path):
     np.testing.assert_array_equal(ep.faces, faces)
     assert report.plot_episodes(data, episodes, tmp_path / "f8.png", CFG)
     assert_png(tmp_path / "f8.png")
-    assert report.short_action_label("ptz", 1) == "2: -pi/75 tilt"
-    assert report.short_action_label("arm", 0) == "1: +0.1 m Y"
+    assert short_action_label("ptz", 1) == "2: -pi/75 tilt"
+    assert short_action_label("arm", 0) == "1: +0.1 m Y"
 
 
 def test_watch_rereads_only_changed_files(tmp_path, monkeypatch):

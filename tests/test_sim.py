@@ -10,7 +10,7 @@ import numpy as np
 import pybullet as p
 import pytest
 
-from facefind_common.mdp import FaceDetector, is_success
+from facefind_common.core.mdp import FaceDetector, is_success
 from facefind_common.sim import N_PERSONS, PARTS, make_rig, person_spec
 from facefind_common.sim.room import FLOOR
 

@@ -19,7 +19,7 @@ import pytest
 from netutil import free_port, wait_for
 
 from facefind_common.ops.supervise import RestartPolicy, Supervisor
-from facefind_common.procs import service_argv
+from facefind_common.utils.procs import service_argv
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -69,7 +69,7 @@ def test_a_child_that_ran_stably_restarts_after_the_initial_backoff(tmp_path):
 def test_a_niced_service_keeps_its_niceness_across_restarts(tmp_path):
     """`facefind up` starts the services whose every step renders a frame at BACKGROUND_NICE, so the learner
     gets the CPU first; a restarted one comes back niced too."""
-    from facefind_common.up import BACKGROUND_NICE, UpConfig, background_services
+    from facefind_common.ops.up import BACKGROUND_NICE, UpConfig, background_services
 
     assert background_services(UpConfig(rig="ptz", env="mixed", actors=2)) == {"actor-1", "camera-emulator", "bridge"}
     assert background_services(UpConfig(rig="ptz", env="replay", bridge=False)) == set()
@@ -101,7 +101,7 @@ UP_DRIVER = """
 import sys
 from pathlib import Path
 from facefind_common.ops.supervise import RestartPolicy
-from facefind_common.up import UpConfig, run
+from facefind_common.ops.up import UpConfig, run
 a = sys.argv[1:]
 cfg = UpConfig(rig="ptz", actors=1, env="replay", dataset=Path(a[0]), port=int(a[1]), run_dir=Path(a[2]),
                time_budget=float(a[3]), eval_every=100, bridge=a[4] == "bridge", camera_ports=(int(a[5]), int(a[6])),
@@ -133,8 +133,7 @@ class Watch:
     """The test's own view of the bus, as operator: membership and the learner's update count."""
 
     def __init__(self, run_dir: Path, port: int):
-        from facefind_common import bus, wire
-        from facefind_common.transport import auth
+        from facefind_common.transport import auth, bus, wire
 
         secrets = run_dir / "secrets"
         wait_for(lambda: (secrets / "router.json5").exists() and pids(run_dir).get("router"), 60, "the router")
@@ -220,7 +219,7 @@ def test_every_kind_of_child_comes_back_after_sigkill_and_learning_goes_on(tmp_p
         print("restart times (s):", {k: round(v, 2) for k, v in times.items()})
 
         # the recorder's file cut by the SIGKILL stays readable (facefind's reader of truncated files)
-        from facefind_common import mcaplog
+        from facefind_common.recording import mcaplog
 
         assert recordings
         for path in recordings:
@@ -257,7 +256,7 @@ def test_a_crash_loop_ends_the_run_non_zero_and_names_the_child(tmp_path, small_
 
 
 def test_up_passes_other_camera_ports_to_the_emulator_and_the_bridge(tmp_path):
-    from facefind_common.up import UpConfig, commands
+    from facefind_common.ops.up import UpConfig, commands
 
     default = commands(UpConfig(), tmp_path)
     assert "--udp-port" not in default["camera-emulator"] and "--camera" not in default["bridge"]  # as compose

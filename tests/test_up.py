@@ -65,7 +65,7 @@ def test_status_says_when_there_is_no_system_to_show():
 
 def test_up_passes_the_exploration_choice_to_actors_only(tmp_path):
     """`facefind up --epsilon apex` gives every actor the Ape-X epsilons; the evaluator stays greedy."""
-    from facefind_common.up import UpConfig, commands
+    from facefind_common.ops.up import UpConfig, commands
 
     default = commands(UpConfig(rig="arm", env="replay"), tmp_path)
     assert all("--epsilon" not in argv for argv in default.values())  # linear: the actor's own default
@@ -83,8 +83,8 @@ def test_up_seed_reaches_the_learner_and_every_actor(tmp_path):
     """`facefind up --seed 3` seeds the learner's network and replay sampling and each actor's episodes
     (bench/time_to_level.py runs several seeds of both systems); an explicit `--set seed=...` still wins
     for the learner, as it comes later on its command line."""
-    from facefind_common.up import UpConfig, commands
-    from services.actor.actor import parse_args as actor_args
+    from facefind_common.ops.up import UpConfig, commands
+    from facefind_common.runtime.actor import parse_args as actor_args
     from services.learner.learner import parse_args as learner_args
 
     cmds = commands(UpConfig(rig="arm", env="sim", seed=3), tmp_path)
@@ -100,8 +100,8 @@ def test_up_hands_augment_to_replay_actors_and_randomise_to_sim_actors(tmp_path,
     """`facefind up --augment ... --randomise ...`: each goes to the actors whose env uses it, as the actor
     parses it; the evaluator (clean held-out starts, the paper's protocol) gets neither; a bad value is a
     one-line error at `up`, before anything starts."""
-    from facefind_common.up import UpConfig, commands
-    from services.actor.actor import parse_args as actor_args
+    from facefind_common.ops.up import UpConfig, commands
+    from facefind_common.runtime.actor import parse_args as actor_args
 
     cmds = commands(UpConfig(rig="ptz", env="mixed", augment="brightness=20,shift_pad=4",
                              randomise="light_deg=30,noise_std=4"), tmp_path, small_ptz_capture)

@@ -7,9 +7,9 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from facefind_common import visca as v
-from facefind_common.grid import PTZ_PAN_RANGE, PTZ_TILT_RANGE, ptz_grid
-from facefind_common.mdp import PTZ_ACTIONS
+from facefind_common.camera import visca as v
+from facefind_common.core.grid import PTZ_PAN_RANGE, PTZ_TILT_RANGE, ptz_grid
+from facefind_common.core.mdp import PTZ_ACTIONS
 
 H = bytes.fromhex
 

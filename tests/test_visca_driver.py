@@ -9,9 +9,8 @@ import time
 
 import pytest
 
-from facefind_common import visca as v
-from facefind_common.mdp import PTZ_ACTIONS
-from services.ptz_bridge.driver import (
+from facefind_common.camera import visca as v
+from facefind_common.camera.driver import (
     CameraTimeout,
     DriverConfig,
     LinkDown,
@@ -22,7 +21,8 @@ from services.ptz_bridge.driver import (
     UDPTransport,
     open_transport,
 )
-from services.ptz_bridge.emulator import CameraEmulator, EmulatorConfig
+from facefind_common.camera.emulator import CameraEmulator, EmulatorConfig
+from facefind_common.core.mdp import PTZ_ACTIONS
 
 SCALE = 0.05
 FAST = DriverConfig(ack_timeout_s=0.5, udp_retry_s=0.1, udp_retries=4, completion_margin_s=1.0)

@@ -14,8 +14,8 @@ import torch
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
-from facefind_common import wire
-from facefind_common.wire import (
+from facefind_common.transport import wire
+from facefind_common.transport.wire import (
     MAX_T,
     SCHEMAS,
     Control,

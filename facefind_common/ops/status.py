@@ -17,8 +17,8 @@ import math
 import sys
 import time
 
-from .. import bus, wire
-from . import cliargs
+from facefind_common.transport import bus, wire
+from facefind_common.utils import cliargs
 
 
 def _fmt_num(value: object, spec: str) -> str:

@@ -24,7 +24,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..procs import Child, log_tail, stop_all
+from facefind_common.utils.procs import Child, log_tail, stop_all
 
 
 @dataclass

@@ -19,12 +19,12 @@ import time
 
 import numpy as np
 
-from .. import dataset as ds
-from ..capture import parse_persons
-from ..envs import make_replay_env
-from ..evaluate import evaluate
-from .augment import AugmentConfig, augment
-from .pretrained import greedy, load_network
+from facefind_common.envs import dataset as ds
+from facefind_common.envs.augment import AugmentConfig, augment
+from facefind_common.envs.capture import parse_persons
+from facefind_common.envs.env import make_replay_env
+from facefind_common.rl.evaluate import evaluate
+from facefind_common.rl.pretrained import greedy, load_network
 
 
 def parse_row(text: str) -> tuple[tuple[int, ...], tuple[int, ...], AugmentConfig]:

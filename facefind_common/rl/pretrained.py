@@ -43,8 +43,8 @@ def export(source: str | os.PathLike, name: str, card: dict | None = None) -> Pa
     import safetensors.torch
     import torch
 
-    from .. import checkpoint as ckpt
-    from ..network import QNetwork, fingerprint
+    from facefind_common.rl import checkpoint as ckpt
+    from facefind_common.rl.network import QNetwork, fingerprint
 
     online, updates = ckpt.online_weights(resolve_weights(source))
     net = QNetwork(dueling=any(k.startswith("value.") for k in online))
@@ -60,8 +60,8 @@ def export(source: str | os.PathLike, name: str, card: dict | None = None) -> Pa
 
 def load_network(spec: str | os.PathLike):
     """The Q-network (float32, eval mode) of a checkpoint, run folder or pretrained:NAME."""
-    from .. import checkpoint as ckpt
-    from ..network import QNetwork
+    from facefind_common.rl import checkpoint as ckpt
+    from facefind_common.rl.network import QNetwork
 
     online, _ = ckpt.online_weights(resolve_weights(spec))
     net = QNetwork(dueling=any(k.startswith("value.") for k in online))

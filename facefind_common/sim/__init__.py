@@ -5,9 +5,9 @@
     frame.rgb, frame.parts                   # (H, W, 3) uint8, bitmask over PARTS
 """
 
-from .persons import N_PERSONS, PARTS, person_spec
-from .rigs import ArmRig, ArmRigConfig, PtzRig, PtzRigConfig, make_rig
-from .scene import RenderedFrame
+from facefind_common.sim.persons import N_PERSONS, PARTS, person_spec
+from facefind_common.sim.rigs import ArmRig, ArmRigConfig, PtzRig, PtzRigConfig, make_rig
+from facefind_common.sim.scene import RenderedFrame
 
 # Part of every capture's parameter hash: bump it whenever a change would alter rendered frames, so old
 # captures are re-rendered instead of re-used.

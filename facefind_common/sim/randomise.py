@@ -26,9 +26,9 @@ from dataclasses import asdict, dataclass, fields, replace
 import cv2
 import numpy as np
 
-from ..ops.cliargs import _type, key_values
-from .room import RoomConfig
-from .scene import Light
+from facefind_common.sim.room import RoomConfig
+from facefind_common.sim.scene import Light
+from facefind_common.utils.cliargs import arg_type, key_values
 
 
 @dataclass(frozen=True)
@@ -86,7 +86,7 @@ def _int_range(value: str) -> tuple[int, int]:
     return int(lo), int(hi or lo)
 
 
-randomise_arg = _type(Randomisation.parse)  # argparse type for --randomise: its ValueError is the message
+randomise_arg = arg_type(Randomisation.parse)  # argparse type for --randomise: its ValueError is the message
 
 
 @dataclass(frozen=True)

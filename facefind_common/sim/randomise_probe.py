@@ -15,9 +15,9 @@ import time
 
 import numpy as np
 
-from ..mdp import TAU, FaceDetector, to_state
-from . import make_rig
-from .randomise import Randomisation, apply_image, scene_draw
+from facefind_common.core.mdp import TAU, FaceDetector, to_state
+from facefind_common.sim import make_rig
+from facefind_common.sim.randomise import Randomisation, apply_image, scene_draw
 
 # One setting per flag, about as strong as the training would use.
 FLAGS: dict[str, Randomisation] = {

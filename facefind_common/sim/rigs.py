@@ -19,12 +19,12 @@ from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
-from ..grid import PoseGrid, arm_grid, ptz_grid
-from .kinematics import URDF, IKConfig, XArm6
-from .persons import FACE_SIZE, head_size, person_spec
-from .randomise import SceneDraw
-from .room import RoomConfig
-from .scene import Camera, Light, Placement, RenderedFrame, Scene
+from facefind_common.core.grid import PoseGrid, arm_grid, ptz_grid
+from facefind_common.sim.kinematics import URDF, IKConfig, XArm6
+from facefind_common.sim.persons import FACE_SIZE, head_size, person_spec
+from facefind_common.sim.randomise import SceneDraw
+from facefind_common.sim.room import RoomConfig
+from facefind_common.sim.scene import Camera, Light, Placement, RenderedFrame, Scene
 
 # Two captures per person (the paper's train and test images) differ in light, the person's arms, a small
 # step and turn, and the wall colour (room.py).

@@ -20,8 +20,8 @@ import cv2
 import numpy as np
 import pybullet as p
 
-from .persons import PARTS, head_size, tinted_face
-from .room import Backdrop, RoomConfig
+from facefind_common.sim.persons import PARTS, head_size, tinted_face
+from facefind_common.sim.room import Backdrop, RoomConfig
 
 # A part counts as visible when it covers at least this fraction of the frame (76 px at 320x240).
 MIN_PART_FRACTION = 1e-3

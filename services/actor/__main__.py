@@ -2,13 +2,12 @@
 
 import sys
 
-from facefind_common import bus
-from facefind_common.capture import format_persons, parse_persons
-from facefind_common.dataset import DatasetError
-from facefind_common.ops.cliargs import guarded_main
-
-from .actor import Actor, build_env, install_stop_handlers, parse_args
-from .evaluator import Evaluator
+from facefind_common.envs.capture import format_persons, parse_persons
+from facefind_common.envs.dataset import DatasetError
+from facefind_common.runtime.actor import Actor, build_env, install_stop_handlers, parse_args
+from facefind_common.transport import bus
+from facefind_common.utils.cliargs import guarded_main
+from services.actor.evaluator import Evaluator
 
 PROG = "python -m services.actor"
 

@@ -20,12 +20,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from facefind_common import bus, wire
-from facefind_common import checkpoint as ckpt
-from facefind_common.evaluate import evaluate, probe_start_ids, probe_states
-from facefind_common.ops.progress import DEFAULT_EVERY_S, ProgressLine
-
-from .actor import Policy
+from facefind_common.rl import checkpoint as ckpt
+from facefind_common.rl.evaluate import evaluate, probe_start_ids, probe_states
+from facefind_common.runtime.actor import Policy
+from facefind_common.transport import bus, wire
+from facefind_common.utils.progress import DEFAULT_EVERY_S, ProgressLine
 
 
 class Evaluator:

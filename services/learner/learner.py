@@ -36,9 +36,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from facefind_common import bus, wire
-from facefind_common import checkpoint as ckpt
-from facefind_common.dqn import (
+from facefind_common.rl import checkpoint as ckpt
+from facefind_common.rl.dqn import (
     DeviceUnavailable,
     DQNConfig,
     DQNLearner,
@@ -47,8 +46,9 @@ from facefind_common.dqn import (
     priority_beta,
     resolve_device,
 )
-from facefind_common.ops.progress import ProgressLine, add_progress_flag
-from facefind_common.replay import Segment, SegmentError
+from facefind_common.rl.replay_memory import Segment, SegmentError
+from facefind_common.transport import bus, wire
+from facefind_common.utils.progress import ProgressLine, add_progress_flag
 
 
 @dataclass
@@ -273,8 +273,9 @@ def _run_name(run_dir: Path) -> str:
 
 
 def parse_args(argv=None) -> LearnerConfig:
-    from facefind_common.ops import cliargs
-    from facefind_common.train import parse_overrides
+    from facefind_common.rl import args as rl_args
+    from facefind_common.rl.train import parse_overrides
+    from facefind_common.utils import cliargs
 
     p = cliargs.ArgumentParser(prog="python -m services.learner", description=__doc__.splitlines()[0])
     d = LearnerConfig()
@@ -294,7 +295,7 @@ def parse_args(argv=None) -> LearnerConfig:
     add_progress_flag(p)
     p.add_argument("--weights-dtype", choices=["float32", "float16"], default=d.weights_dtype)
     p.add_argument("--max-updates", type=cliargs.nonnegative_int, default=None)
-    p.add_argument("--set", action="append", type=cliargs.dqn_override, metavar="KEY=VALUE",
+    p.add_argument("--set", action="append", type=rl_args.dqn_override, metavar="KEY=VALUE",
                    help="override a DQNConfig field")
     a = p.parse_args(argv)
     try:
@@ -343,6 +344,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    from facefind_common.ops.cliargs import guarded_main
+    from facefind_common.utils.cliargs import guarded_main
 
     sys.exit(guarded_main("python -m services.learner", main))

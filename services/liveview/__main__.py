@@ -2,9 +2,8 @@
 
 import sys
 
-from facefind_common.ops.cliargs import guarded_main
-
-from .liveview import main
+from facefind_common.utils.cliargs import guarded_main
+from services.liveview.liveview import main
 
 if __name__ == "__main__":
     sys.exit(guarded_main("python -m services.liveview", main))

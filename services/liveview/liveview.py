@@ -16,7 +16,7 @@ Topics, per source <src> (an actor's or the bridge's id):
   truncated, weights_version acted with, the 8 Q-values of the view's own network and its version, the
   centring ratio; poses, and for the bridge (real=True) pan/tilt in radians and EVI-D70 VISCA units and the
   soft limits.
-The frame's messages come from facefind_common/tools/foxglove_mirror.py, which the recorder uses too: it writes
+The frame's messages come from facefind_common/recording/foxglove_mirror.py, which the recorder uses too: it writes
 the same image, annotations and step topics with the same protobuf schemas (and `<key>/plot` with the same
 JSON), so one layout (docs/foxglove-layout.json) opens a recording too; `facefind replay FILE` feeds this view.
 
@@ -41,10 +41,7 @@ import numpy as np
 import zenoh
 from foxglove.channels import CompressedImageChannel, ImageAnnotationsChannel
 
-from facefind_common import bus, wire
-from facefind_common.mcaplog import EVENT_SCHEMA, EVENT_SCHEMA_NAME, STATS_SCHEMA, STATS_SCHEMA_NAME, stats_json
-from facefind_common.ops.progress import DEFAULT_EVERY_S, ProgressLine
-from facefind_common.tools.foxglove_mirror import (  # the frame's messages, shared with the recorder's mirrors
+from facefind_common.recording.foxglove_mirror import (  # the frame's messages, shared with the recorder's mirrors
     JPEG_QUALITY,
     STEP_SCHEMA,
     STEP_SCHEMA_NAME,
@@ -53,11 +50,21 @@ from facefind_common.tools.foxglove_mirror import (  # the frame's messages, sha
     centring_ratio,  # noqa: F401 - re-exported (tests/test_liveview.py)
     compressed_image,
     image_topic,
+    plot_topic,
+    plot_values,
     step_record,
     step_topic,
     timestamp,
 )
-from services.recorder.recorder import plot_values  # the recorder's mirror: the same JSON live and recorded
+from facefind_common.recording.mcaplog import (
+    EVENT_SCHEMA,
+    EVENT_SCHEMA_NAME,
+    STATS_SCHEMA,
+    STATS_SCHEMA_NAME,
+    stats_json,
+)
+from facefind_common.transport import bus, wire
+from facefind_common.utils.progress import DEFAULT_EVERY_S, ProgressLine
 
 
 @dataclass(frozen=True)
@@ -80,16 +87,8 @@ class LiveViewConfig:
 # Topics: the recorder's mirror names (<key>/image, <key>/plot, <rig>/membership) plus the view's own
 
 
-def plot_topic(key: str) -> str:
-    return f"{key}/plot"
-
-
-def membership_topic(rig: str) -> str:
-    return f"{bus.ROOT}/{rig}/membership"
-
-
 def live_topic(rig: str) -> str:
-    return f"{membership_topic(rig)}/live"
+    return f"{bus.membership_topic(rig)}/live"
 
 
 LIVE_SCHEMA_NAME = "facefind.Membership"
@@ -156,7 +155,7 @@ class QView:
     def __init__(self, every_s: float):
         import torch
 
-        from services.actor.actor import Policy
+        from facefind_common.runtime.actor import Policy
 
         torch.set_num_threads(1)
         self.every_s = every_s
@@ -301,7 +300,7 @@ class LiveView:
         with self._events_lock:
             events, self._events = self._events, []
         rig = self.cfg.rig
-        channel = self._json_channel(membership_topic(rig), EVENT_SCHEMA_NAME, EVENT_SCHEMA)
+        channel = self._json_channel(bus.membership_topic(rig), EVENT_SCHEMA_NAME, EVENT_SCHEMA)
         for e in events:
             channel.log(json.dumps({"event": "join" if e.joined else "leave", "component": e.component,
                                     "rig": rig, "key": bus.alive_key(rig, e.component)}).encode(),
@@ -364,8 +363,8 @@ class LiveView:
 
 
 def parse_args(argv: list[str] | None = None) -> LiveViewConfig:
-    from facefind_common.ops import cliargs
-    from facefind_common.ops.progress import add_progress_flag
+    from facefind_common.utils import cliargs
+    from facefind_common.utils.progress import add_progress_flag
 
     d = LiveViewConfig()
     p = cliargs.ArgumentParser(prog="python -m services.liveview", description=__doc__.splitlines()[0])

@@ -18,17 +18,15 @@ from pathlib import Path
 
 import torch
 
-from facefind_common import bus
-from facefind_common.cli import epsilon_arg
-from facefind_common.grid import ptz_grid
-from facefind_common.mdp import DetectorConfig
-from facefind_common.ops.progress import add_progress_flag
-from facefind_common.visca import MODELS, ViscaError
-from services.actor.actor import ActorConfig
-
-from .bridge import COMPONENT, RIG, Bridge, BridgeConfig, CameraWorld, WorldConfig, sub_grid, sweep
-from .driver import DriverConfig, PTZCamera, open_transport
-from .frames import FreshConfig, Grabber
+from facefind_common.camera.driver import DriverConfig, PTZCamera, open_transport
+from facefind_common.camera.frames import FreshConfig, Grabber
+from facefind_common.camera.visca import MODELS, ViscaError
+from facefind_common.core.grid import ptz_grid
+from facefind_common.core.mdp import DetectorConfig
+from facefind_common.runtime.actor import ActorConfig
+from facefind_common.transport import bus
+from facefind_common.utils.progress import add_progress_flag
+from services.ptz_bridge.bridge import COMPONENT, RIG, Bridge, BridgeConfig, CameraWorld, WorldConfig, sub_grid, sweep
 
 log = logging.getLogger("services.ptz_bridge")
 
@@ -46,7 +44,7 @@ def _slice(text: str) -> slice:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from facefind_common.ops import cliargs
+    from facefind_common.utils import cliargs
 
     p = cliargs.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
     p.add_argument("--camera", default=DEFAULT_CAMERA,
@@ -61,7 +59,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--zenoh-mode", choices=("client", "peer"), default="client")
     g.add_argument("--id", default=COMPONENT, help=f"component id (default {COMPONENT})")
     g = p.add_argument_group("acting (collect)")
-    g.add_argument("--epsilon", default="linear", type=epsilon_arg,
+    g.add_argument("--epsilon", default="linear", type=cliargs.epsilon_arg,
                    help="linear (default) | apex | a fixed value in [0, 1]")
     g.add_argument("--index", type=int, default=0, help="Ape-X epsilon: this actor's index")
     g.add_argument("--n-actors", type=int, default=1)
@@ -160,7 +158,7 @@ def _run(args, stop: threading.Event) -> int:
             print(f"{PROG}: error: argument --pan-slice/--tilt-slice: {e}", file=sys.stderr)
             return 2
     if args.weights:
-        from facefind_common.checkpoint import CheckpointError, online_weights
+        from facefind_common.rl.checkpoint import CheckpointError, online_weights
         from facefind_common.rl.pretrained import resolve_weights
 
         try:  # before the camera moves: a bad file is the user's to fix (pretrained:ptz names the shipped one)
@@ -208,6 +206,6 @@ def _run(args, stop: threading.Event) -> int:
 
 
 if __name__ == "__main__":
-    from facefind_common.ops.cliargs import guarded_main
+    from facefind_common.utils.cliargs import guarded_main
 
     sys.exit(guarded_main(PROG, main))

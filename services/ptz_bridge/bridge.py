@@ -16,7 +16,7 @@ Three layers, each usable on its own (the tests drive the first two directly):
     it only when it is off the grid by more than the tolerance: find mode, wherever the camera was left.
 - `run_episode`: one episode with any action chooser. A CameraStuck ends it as "aborted": the verified
   steps are kept, the unreached one is dropped, and it is neither a success nor a failure of the policy.
-- `Bridge`: the actor around it (subclass of services.actor.actor.Actor: same Policy, epsilon, weights
+- `Bridge`: the actor around it (subclass of facefind_common.runtime.actor.Actor: same Policy, epsilon, weights
   subscription, learner-away buffer and keys, component id `bridge`), with the collect loop, the find
   queryable, Stats and the log's progress line; epsilon is capped at BridgeConfig.max_epsilon whatever
   the bus says; `sweep` writes a capture dataset of the grid.
@@ -43,16 +43,17 @@ import msgpack
 import numpy as np
 import zenoh
 
-from facefind_common import __version__, bus, dataset, wire
-from facefind_common.envs import is_eval_start
-from facefind_common.grid import Axis, PoseGrid, ptz_grid
-from facefind_common.mdp import MAX_STEPS, TAU, DetectorConfig, FaceDetector, reward, to_state
-from facefind_common.replay import SegmentBuilder
-from facefind_common.visca import PAPER_LIMITS, CameraError, ViscaError, ptz_action_units
-from services.actor.actor import Actor, ActorConfig, epsilon_for
-
-from .driver import CameraBusy, CameraTimeout, LinkDown, OutOfRange, PTZCamera
-from .frames import Frame, FreshConfig, FrozenVideo, Grabber, NoFrame, fresh_frame
+from facefind_common import __version__
+from facefind_common.camera.driver import CameraBusy, CameraTimeout, LinkDown, OutOfRange, PTZCamera
+from facefind_common.camera.frames import Frame, FreshConfig, FrozenVideo, Grabber, NoFrame, fresh_frame
+from facefind_common.camera.visca import PAPER_LIMITS, CameraError, ViscaError, ptz_action_units
+from facefind_common.core.grid import Axis, PoseGrid, ptz_grid
+from facefind_common.core.mdp import MAX_STEPS, TAU, DetectorConfig, FaceDetector, reward, to_state
+from facefind_common.envs import dataset
+from facefind_common.envs.env import is_eval_start
+from facefind_common.rl.replay_memory import SegmentBuilder
+from facefind_common.runtime.actor import Actor, ActorConfig, epsilon_for
+from facefind_common.transport import bus, wire
 
 log = logging.getLogger(__name__)
 
@@ -735,7 +736,7 @@ def serpentine(grid: PoseGrid) -> Iterator[int]:
 
 def sweep(world: CameraWorld, out: Path, *, camera_info: dict, person: int = -1, variant: int = 0,
           jpeg: bool = False, progress: bool = True, retries: int = 3) -> Path:
-    """Traverse the world's grid and write a capture dataset (facefind_common.dataset) that
+    """Traverse the world's grid and write a capture dataset (facefind_common.envs.dataset) that
     make_replay_env loads. Parts are unknown on a camera (PARTS_UNKNOWN). Absolute moves only."""
     from tqdm import tqdm
 

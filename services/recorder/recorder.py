@@ -24,7 +24,7 @@ that reached the actors, `facefind replay` finds the full ones where they always
 messages cost at most one per interval. A payload that does not decode as Weights is recorded in full.
 
 Foxglove mirrors (off with --no-mirrors), written by the worker thread off the Zenoh thread, with the live
-view's topics and typed schemas (facefind_common/tools/foxglove_mirror.py), so one layout shows both:
+view's topics and typed schemas (facefind_common/recording/foxglove_mirror.py), so one layout shows both:
 - `<key>/image`: foxglove.CompressedImage, protobuf (JPEG quality 80: a quarter of PNG's size on disk for these
   frames; see docs/recording.md), `<key>/annotations`: foxglove.ImageAnnotations, protobuf (face box, centre,
   tau circle, action), and `<key>/step`: facefind.LiveStep JSON (no Q-values: the recorder runs no network),
@@ -55,9 +55,9 @@ from pathlib import Path
 
 import zenoh
 
-from facefind_common import bus, wire
-from facefind_common.mcaplog import STEP_SCHEMA_NAME, WEIGHTS_HEADER_SCHEMA_NAME, McapLogConfig, McapLogWriter
-from facefind_common.ops.progress import DEFAULT_EVERY_S, ProgressLine, add_progress_flag
+from facefind_common.recording.mcaplog import STEP_SCHEMA_NAME, WEIGHTS_HEADER_SCHEMA_NAME, McapLogConfig, McapLogWriter
+from facefind_common.transport import bus, wire
+from facefind_common.utils.progress import DEFAULT_EVERY_S, ProgressLine, add_progress_flag
 
 MIRRORED_KINDS = ("transitions", "stats", "episodes", "eval")
 MIN_FRAME_GAP_NS = 1_000_000  # mirror frame spacing bounds (see module doc)
@@ -104,33 +104,13 @@ class RecorderConfig:
         return (self.rig,) if self.rig else wire.RIGS
 
 
-def membership_topic(rig: str) -> str:
-    return f"{bus.ROOT}/{rig}/membership"
-
-
-def plot_values(msg: wire.Message) -> dict[str, float | int | bool] | None:
-    """The numeric fields of a message for Foxglove's plot panel, or None if it has none worth plotting."""
-    if isinstance(msg, wire.Stats):
-        values = msg.values
-    elif isinstance(msg, wire.EpisodeStats):
-        values = {"episode": msg.episode, "steps": msg.steps, "episode_return": msg.episode_return,
-                  "success": msg.success, "epsilon": msg.epsilon, "weights_version": msg.weights_version}
-    elif isinstance(msg, wire.EvalResult):
-        values = {"iteration": msg.iteration, "avg_steps": msg.avg_steps, "avg_reward": msg.avg_reward,
-                  "success_rate": msg.success_rate, "optimality_gap": msg.optimality_gap}
-    else:
-        return None
-    numeric = {k: v for k, v in values.items() if isinstance(v, bool | int | float)}
-    return numeric or None
-
-
 class MirrorWorker:
     """Decodes and re-encodes for Foxglove on its own thread; `offer` (the Zenoh thread) never waits."""
 
     def __init__(self, writer: McapLogWriter, every: int, capacity: int):
         from foxglove.messages import CompressedImage, ImageAnnotations  # the mirrors only: --no-mirrors skips it
 
-        from facefind_common.tools import foxglove_mirror
+        from facefind_common.recording import foxglove_mirror
 
         self.fox = foxglove_mirror
         self.image_schema = foxglove_mirror.protobuf_schema(CompressedImage)
@@ -180,7 +160,7 @@ class MirrorWorker:
         if isinstance(msg, wire.Transitions):
             self._mirror_frames(key, msg, recv_ns)
             return
-        values = plot_values(msg)
+        values = self.fox.plot_values(msg)
         if values is not None and self.writer.write_stats(f"{key}/plot", values, recv_ns=recv_ns):
             self.mirrored += 1
 
@@ -370,7 +350,7 @@ class Recorder:
         with self._lock:
             (self.live.add if joined else self.live.discard)(key)
             self.membership_events += 1
-        self.writer.write_event(membership_topic(rig), {
+        self.writer.write_event(bus.membership_topic(rig), {
             "event": "join" if joined else "leave", "component": parts[-1], "rig": rig, "key": key,
         }, recv_ns=recv_ns)
 
@@ -471,7 +451,7 @@ def _weights_every(value: str) -> float | None:
 
 def parse_args(argv: list[str] | None = None) -> RecorderConfig:
     d = RecorderConfig()
-    from facefind_common.ops import cliargs
+    from facefind_common.utils import cliargs
 
     p = cliargs.ArgumentParser(prog="python -m services.recorder", description=__doc__.splitlines()[0])
     p.add_argument("--out", type=Path, default=d.out, help="folder for the .mcap files")

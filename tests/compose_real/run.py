@@ -53,7 +53,7 @@ SUCCESS = 0.9
 
 # The operator's "checkpoint" command on the bus, sent from inside the learner's container (its credentials).
 REQUEST_CHECKPOINT = """
-from facefind_common import bus, wire
+from facefind_common.transport import bus, wire
 with bus.open_session("client", connect=["tcp/router:{port}"], role="operator") as session:
     session.put(bus.control_key("ptz", "learner"), wire.Control(command="checkpoint").encode())
 print("asked the learner for a checkpoint")
@@ -165,8 +165,8 @@ def capture_cache_volume(figures: dict) -> str:
     """The `data` volume kept between runs: the capture service renders the ptz grid once per machine (minutes
     on 2 shared cores) and re-uses it afterwards, as it does on a restart. Named by the capture's parameter
     hash, so a change to the capture parameters starts a new one."""
-    from facefind_common.capture import CaptureSpec
-    from facefind_common.dataset import params_hash
+    from facefind_common.envs.capture import CaptureSpec
+    from facefind_common.envs.dataset import params_hash
 
     name = f"{PROJECT}-capture-{params_hash(CaptureSpec(rig='ptz', persons=(0,)).params())}"
     if sh("docker", "volume", "inspect", name, check=False, quiet=True).returncode != 0:
@@ -179,7 +179,7 @@ def capture_cache_volume(figures: dict) -> str:
 
 def checkpoint_file(mount: Path) -> Path | None:
     """The learner's checkpoint in the runs volume (compose.yaml: --run-dir /runs/ptz), once it is written."""
-    from facefind_common.checkpoint import checkpoint_path
+    from facefind_common.rl.checkpoint import checkpoint_path
 
     path = checkpoint_path(mount / "ptz" / "checkpoint")
     return path if path.is_file() else None
@@ -187,7 +187,7 @@ def checkpoint_file(mount: Path) -> Path | None:
 
 def read_recording(mount: Path, figures: dict) -> None:
     sys.path.insert(0, str(ROOT))
-    from facefind_common import mcaplog
+    from facefind_common.recording import mcaplog
 
     files = sorted((mount / "ptz").rglob("*.mcap"))
     if not files:

@@ -1,1 +1,0 @@
-"""Tools: viewers and the like (the Foxglove mirror shared by the live view and the recorder)."""
