@@ -9,6 +9,7 @@
 #                         machine only; 0.0.0.0 lets actors on other machines connect)
 #   FACEFIND_BASE_IMAGE   the facefind image's base (default python:3.11-slim)
 #   FACEFIND_EVAL_EVERY   the evaluator evaluates every this many updates (default 5000)
+#   FACEFIND_RECORD_MAX_MB  the recording's retention: oldest files deleted past this many MB (default 2048)
 name: facefind
 
 x-facefind: &facefind
@@ -100,7 +101,7 @@ services:
   recorder:
     <<: *facefind
     command: ["python", "-m", "services.recorder", "--rig", "ptz", "--connect", "tcp/router:7447",
-              "--out", "/runs/ptz/recording"]
+              "--out", "/runs/ptz/recording", "--max-total-mb", "${FACEFIND_RECORD_MAX_MB:-2048}"]
 
   # The Foxglove live view (docs/liveview.md): open ws://localhost:8765 in Foxglove or Lichtblick.
   liveview:
@@ -116,6 +117,8 @@ services:
     depends_on: []
     command: ["python", "-m", "services.camera_emulator", "--host", "0.0.0.0", "--persons", "0",
               "--time-scale", "0.25"]
+    # VISCA has no authentication: the camera is reachable from the bridge only (docs/security.md).
+    networks: [camera]
     healthcheck:
       test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8080/state')"]
       interval: 10s
@@ -134,6 +137,14 @@ services:
         condition: service_started
     command: ["python", "-m", "services.ptz_bridge", "--connect", "tcp/router:7447", "--mode", "collect",
               "--camera", "visca-udp://camera-emulator:52381", "--video", "http://camera-emulator:8080/stream.mjpg"]
+    networks: [default, camera]
+
+networks:
+  default:
+  # The camera's own network: the emulator and the bridge, nothing else, no way out (a real camera: its own
+  # VLAN or a point-to-point link to the bridge host, docs/security.md).
+  camera:
+    internal: true
 
 volumes:
   data:

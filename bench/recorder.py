@@ -194,13 +194,18 @@ def _zstd_bytes(payloads: list[bytes], chunk: int = 300_000) -> int:
 
 def _kind(topic: str) -> str:
     parts = topic.split("/")
-    for suffix, name in (("/image", "image mirror"), ("/plot", "plot mirror"), ("/header", "weights header")):
+    if topic.endswith("/frames") and parts[1] == "recorder":
+        return "transitions frames"  # the frame store's records (mcaplog.FrameStore)
+    for suffix, name in (("/image", "image mirror"), ("/annotations", "annotations mirror"), ("/step", "step mirror"),
+                         ("/plot", "plot mirror"), ("/header", "weights header")):
         if topic.endswith(suffix):
             return name
     return parts[2] if len(parts) > 2 else topic
 
 
-def recording_size(folder: Path) -> None:
+def recording_size(folder: Path, expand: bool = False) -> None:
+    """Per kind, the records as the file holds them (a frame store's records and the segments that name
+    them), or with `expand` the messages as received (what a recorder without a frame store writes)."""
     from collections import defaultdict
 
     from facefind_common.recording import mcaplog
@@ -212,17 +217,23 @@ def recording_size(folder: Path) -> None:
     kinds: dict[str, list[bytes]] = defaultdict(list)
     start = end = None
     for f in files:
-        for m in mcaplog.iter_messages(f):
-            kinds[_kind(m.topic)].append(m.data)
+        for _, channel, m in mcaplog.Scan(f, expand=expand):
+            if expand and channel.topic == mcaplog.FRAMES_TOPIC:
+                continue  # their bytes are in the expanded segments
+            kinds[_kind(channel.topic)].append(m.data)
             start = m.log_time if start is None else min(start, m.log_time)
             end = m.log_time if end is None else max(end, m.log_time)
     span = max((end - start) / 1e9, 1e-9)
     print(f"{folder}: {len(files)} files, {size / 1e6:.1f} MB on disk over {span:.0f} s recorded: "
-          f"{size / 1e6 / span * 3600:.0f} MB/hour")
+          f"{size / 1e6 / span * 3600:.0f} MB/hour" + ("; per kind as received (--expand)" if expand else ""))
+    total = 0
     for kind, payloads in sorted(kinds.items(), key=lambda kv: -sum(map(len, kv[1]))):
         raw, packed = sum(map(len, payloads)), _zstd_bytes(payloads)
-        print(f"  {kind:<15}{len(payloads):>7} msgs {raw / 1e6:>8.1f} MB payload {packed / 1e6:>8.1f} MB zstd "
+        total += packed
+        print(f"  {kind:<19}{len(payloads):>7} msgs {raw / 1e6:>8.1f} MB payload {packed / 1e6:>8.1f} MB zstd "
               f"({packed / 1e6 / span * 3600:>6.0f} MB/h)")
+    print(f"  {'all kinds':<19}{'':>7}      {'':>8}            {total / 1e6:>8.1f} MB zstd "
+          f"({total / 1e6 / span * 3600:>6.0f} MB/h)")
 
 
 def mirror_formats(folder: Path) -> None:
@@ -255,12 +266,14 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=2.0, help="length of each load step")
     ap.add_argument("--dir", type=Path, default=Path(tempfile.gettempdir()), help="where the files go")
     ap.add_argument("--size", type=Path, default=None, metavar="FOLDER", help="MB per hour of a recording, by kind")
+    ap.add_argument("--expand", action="store_true",
+                    help="--size: per kind as received, frame store undone (what a recorder without one writes)")
     ap.add_argument("--mirror-formats", type=Path, default=None, metavar="FOLDER",
                     help="PNG vs JPEG image mirrors of a recording's frames")
     args = ap.parse_args()
     if args.size or args.mirror_formats:
         if args.size:
-            recording_size(args.size)
+            recording_size(args.size, args.expand)
         if args.mirror_formats:
             mirror_formats(args.mirror_formats)
         return

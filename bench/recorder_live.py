@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import socket
 import subprocess
 import sys
 import tempfile
@@ -30,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from facefind_common.transport import bus, wire
+from facefind_common.utils.net import free_port
 
 REPO = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "PYTHONPATH": str(REPO), "PYTHONUNBUFFERED": "1"}
@@ -55,11 +55,6 @@ COUNTER = textwrap.dedent("""
 RECORDER = "import sys; sys.setswitchinterval(float(sys.argv[1])); from services.recorder.recorder import main; " \
            "sys.exit(main(sys.argv[2:]))"
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def cpu_s(pid: int) -> float:

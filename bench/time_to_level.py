@@ -39,7 +39,6 @@ import json
 import math
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -49,6 +48,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from facefind_common.utils.net import free_port  # noqa: E402
 from facefind_common.utils.procs import Child  # noqa: E402
 
 RIG = "arm"
@@ -71,11 +71,6 @@ class Outcome:
     def best(self) -> dict | None:
         return max(self.evals, key=lambda e: e["success_rate"], default=None)
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def facefind(*args: str) -> list[str]:

@@ -35,7 +35,6 @@ import argparse
 import multiprocessing as mp
 import os
 import queue
-import socket
 import sys
 import tempfile
 import time
@@ -46,6 +45,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from facefind_common.transport import bus, wire  # noqa: E402
+from facefind_common.utils.net import free_port  # noqa: E402
 from facefind_common.utils.procs import Child, service_argv  # noqa: E402
 
 RIG = "arm"
@@ -54,11 +54,6 @@ POSE_DIM = 3  # the arm env's info["pose"] has 3 values
 GOAL_TRANSITIONS_PER_S = 20_000
 GOAL_WEIGHTS_P99_MS = 200.0
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def start_router(endpoint: str, log: Path, timeout: float = 20.0) -> Child:
@@ -198,13 +193,15 @@ def ingest_ceiling(learner, seconds: float) -> tuple[float, float]:
 
 def run_ingest(endpoint: str, args) -> None:
     from facefind_common.rl.dqn import DQNConfig
+    from services.learner.door import DoorConfig
     from services.learner.learner import Learner, LearnerConfig
 
     print(f"\n(a) ingest: actors -> router -> Learner.drain() (Inbox + decode + add_segment), "
           f"{args.warmup:.0f} s warm-up, {args.window:.0f} s window; {load()}", flush=True)
     with tempfile.TemporaryDirectory() as tmp, bus.open_session("client", connect=[endpoint]) as session:
         cfg = LearnerConfig(rig=RIG, run_dir=Path(tmp) / "learner", inbox_capacity=args.inbox_capacity,
-                            dqn=DQNConfig(replay_size=args.replay_size))
+                            dqn=DQNConfig(replay_size=args.replay_size),
+                            door=DoorConfig(source_rate=0, credit_margin=None))  # the bench measures the ceiling
         learner = Learner(cfg, session)
         try:
             ceiling = ingest_ceiling(learner, 3.0)

@@ -14,12 +14,12 @@ from __future__ import annotations
 
 import argparse
 import multiprocessing as mp
-import socket
 import time
 
 import numpy as np
 
 from facefind_common.transport import bus, wire
+from facefind_common.utils.net import free_port
 
 
 def make_transitions(steps: int, seed: int = 0) -> wire.Transitions:
@@ -45,11 +45,6 @@ def bench_wire(steps: int, seconds: float) -> None:
         print(f"wire {name:12s} T={steps}: {rate:8.0f} msg/s = {rate * steps:9.0f} transitions/s "
               f"= {rate * len(payload) / 1e6:7.0f} MB/s  ({len(payload)} B/msg)")
 
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _subscriber(endpoint, n, decode, extra, ready, result):
@@ -89,7 +84,7 @@ def _publisher(endpoint, n, steps, congestion, extra, go, result):
 
 def bench_bus(n: int, steps: int, decode: bool, congestion: str, shm: bool) -> None:
     ctx = mp.get_context("spawn")
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     extra = {"transport/shared_memory/enabled": shm}
     with bus.open_session("router", listen=[endpoint], extra=extra):
         ready, go, sub_result, pub_result = ctx.Event(), ctx.Event(), ctx.Queue(), ctx.Queue()

@@ -16,7 +16,8 @@ def _capture(args) -> int:
 
     spec = CaptureSpec(rig=args.rig, persons=parse_persons(args.persons),
                        variants=tuple(int(v) for v in args.variants.split(",")), fine_tilt=args.fine_tilt,
-                       width=args.width, height=args.height, jpeg=args.jpeg)
+                       width=args.width, height=args.height, jpeg=args.jpeg, randomise=args.randomise,
+                       seed=args.seed)
     path = capture(spec, args.out, workers=args.workers, force=args.force)
     data = load(path)
     print(f"capture: {path} ({data.n_scenes} scenes x {data.grid.size} poses)")
@@ -52,10 +53,11 @@ def _up(args) -> int:
                    persons=args.persons, eval_persons=args.eval_persons, port=args.port, run_dir=args.run_dir,
                    eval_variant=args.eval_variant,
                    until_success=args.until_success, time_budget=args.time_budget, record=not args.no_record,
-                   bridge=not args.no_bridge, learner_args=[x for s in (args.set or []) for x in ("--set", s)],
+                   bridge=not args.no_bridge, learner_args=[x for s in (args.set or []) for x in ("--set", s)]
+                   + (["--init", args.init] if args.init else []),
                    dataset=args.dataset, eval_every=args.eval_every, epsilon=args.epsilon, seed=args.seed,
                    auth=not args.no_auth, live_view_port=None if args.no_live_view else args.live_view_port,
-                   augment=args.augment, randomise=args.randomise)
+                   augment=args.augment, randomise=args.randomise, record_max_mb=args.record_max_mb)
     return run(cfg)
 
 
@@ -68,11 +70,17 @@ SERVICES = {"actor": "services.actor.__main__", "learner": "services.learner.lea
 
 def _alive(args) -> int:
     """Exit 0 when COMPONENT's liveliness token is on the network (compose healthchecks use this)."""
+    from facefind_common.ops.operator import ConnectProblem, open_operator_session
     from facefind_common.transport import bus
     from facefind_common.utils.net import socket_hostname
 
     component = socket_hostname() if args.component == "auto" else args.component
-    with bus.open_session("client", connect=[args.connect], role="operator") as session:
+    try:  # credentials: $FACEFIND_SECRETS, else the running `facefind up`'s or Compose's (ops/operator.py)
+        session = open_operator_session(args.connect)
+    except ConnectProblem as e:
+        print(f"facefind alive: {e}", file=sys.stderr)
+        return 1
+    with session:
         replies = list(session.liveliness().get(bus.alive_key(args.rig, component), timeout=args.timeout))
     alive = any(r.ok is not None for r in replies)
     print(f"{component}: {'alive' if alive else 'not alive'}")
@@ -123,6 +131,10 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--jpeg", action="store_true", help="also store full-resolution JPEG frames")
     c.add_argument("--workers", type=cliargs.positive_int, default=None, help="processes (default: every core)")
     c.add_argument("--force", action="store_true", help="overwrite an existing file made with other parameters")
+    c.add_argument("--randomise", type=rl_args.randomise, default=None, metavar="KEY=VALUE,...",
+                   help="one draw per scene: lifelike persons, rooms, light, camera (facefind_common/sim/randomise.py;"
+                        " 'people' = all of them)")
+    c.add_argument("--seed", type=int, default=0, help="--randomise: the seed of every scene's draw")
     c.set_defaults(func=_capture)
 
     o = sub.add_parser("oracle", help="BFS optimal steps from every start of a capture")
@@ -142,6 +154,11 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("--until-success", type=cliargs.fraction, default=None)
     u.add_argument("--time-budget", type=cliargs.positive_seconds, default=None, metavar="SECONDS")
     u.add_argument("--no-record", action="store_true", help="do not start the MCAP recorder")
+    u.add_argument("--init", type=rl_args.weights, default=None, metavar="WEIGHTS",
+                   help="the learner starts from these weights (fine-tuning, e.g. pretrained:ptz with --dataset)")
+    u.add_argument("--record-max-mb", type=cliargs.number_in(16.0, 1e9, what="a size in MB"), default=2048.0,
+                   metavar="MB", help="the recording's retention: oldest files deleted past this (default 2048; "
+                                      "docs/recording.md)")
     u.add_argument("--no-bridge", action="store_true", help="ptz: do not start the camera emulator and bridge")
     u.add_argument("--no-live-view", action="store_true", help="do not start the Foxglove live view")
     u.add_argument("--live-view-port", type=cliargs.port, default=8765,
@@ -184,11 +201,14 @@ def build_parser() -> argparse.ArgumentParser:
     si.add_argument("dir", type=cliargs.out_dir)
     si.add_argument("--tls", action="store_true", help="also a private CA and certificates for mutual TLS")
     si.add_argument("--force", action="store_true", help="regenerate every credential and certificate")
-    si.add_argument("--host", action="append", default=[], metavar="NAME",
+    from facefind_common.transport.auth import host_name
+
+    si.add_argument("--host", action="append", default=[], metavar="NAME", type=cliargs.arg_type(host_name),
                     help="--tls: a name or IP clients reach the router by (repeatable; localhost, 127.0.0.1 "
                          "and router are always in)")
     si.set_defaults(func=_secrets_init)
 
+    from facefind_common.ops.find import add_find_parser
     from facefind_common.ops.replaytool import add_inspect_parser, add_replay_parser
     from facefind_common.ops.status import add_status_parser
     from facefind_common.report.figures import add_report_parser
@@ -197,12 +217,13 @@ def build_parser() -> argparse.ArgumentParser:
     add_report_parser(sub)
     add_replay_parser(sub)
     add_inspect_parser(sub)
+    add_find_parser(sub)
 
     t = sub.add_parser("train", help="single-process DQN training (the reference loop)")
     t.add_argument("--rig", choices=["arm", "ptz"], default="arm")
     t.add_argument("--env", choices=["replay", "sim"], default="replay", help="replay a capture or render live")
-    t.add_argument("--dataset", type=rl_args.capture_file, default=None,
-                   help="capture .mcap (default: captured on first use)")
+    t.add_argument("--dataset", type=rl_args.capture_file, default=None, action="append",
+                   help="capture .mcap (default: captured on first use); repeat to train on several at once")
     t.add_argument("--persons", type=cliargs.persons, default="0", help="training persons, e.g. 0-9")
     t.add_argument("--eval-persons", type=cliargs.persons, default=None,
                    help="held-out persons to evaluate on, e.g. 10-14")

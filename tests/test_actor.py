@@ -124,6 +124,36 @@ def test_learner_away_buffer_drops_the_oldest_and_counts(tmp_path):
     assert episodes == list(range(20, 25))  # the newest five (one segment per episode of <= 20 steps)
 
 
+def test_actor_asks_for_the_newest_weights_when_the_learner_is_back(tmp_path):
+    """A learner away (a partition, a restart) and back: the actor fetches weights/latest at once instead of
+    waiting for the next weights put (up to publish_every updates later): the learner here never puts."""
+    from facefind_common.rl.network import QNetwork
+
+    g = small_ptz_grid()
+    path = make_capture(tmp_path / "ptz.mcap", g, centred_at((1, 1), scale=1.0))
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    state = QNetwork().state_dict()
+    with bus.open_session("peer", listen=[endpoint]) as session:
+        actor = Actor(ActorConfig(rig="ptz", actor_id="actor-f"), session, env=make_replay_env(path))
+        try:
+            for version, run in ((3, "away.0"), (7, "away.0")):
+                with bus.open_session("peer", connect=[endpoint]) as learner:
+                    latest = bus.LatestQueryable(learner, bus.weights_latest_key("ptz"))
+                    latest.set(wire.Weights.from_state_dict(state, version=version, run=run).encode())
+                    token = bus.declare_alive(learner, "ptz", "learner")
+
+                    def holds(version=version) -> bool:
+                        actor.poll_weights()
+                        return actor.policy.version == version
+                    wait_until(holds, 20, f"the actor fetching version {version}")
+                    token.undeclare()
+                    latest.close()
+                wait_until(lambda: not actor.learner_present(), 10, "the learner's token leaving")
+            assert actor.weight_swaps == 2
+        finally:
+            actor.close()
+
+
 def test_actor_waits_for_a_learner_after_its_start_up_allowance(tmp_path):
     """Before any learner Stats, an actor stops at its share of learning_starts instead of racing ahead."""
     import threading

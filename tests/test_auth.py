@@ -265,6 +265,50 @@ def test_mutual_tls_connects_with_a_certificate_and_refuses_a_client_without(tmp
             publisher.close()
 
 
+def test_meshed_routers_carry_each_role_and_keep_its_rules(tmp_path, monkeypatch):
+    """Two routers on `secrets init --tls`'s router.json5, B connecting to A (docs/multihost.md): weights go
+    from the learner on A to an actor on B and experience back, across the router link; a rogue with the
+    actor's credentials on B still cannot publish weights (B's router drops them: an operator on A gets the
+    rogue's allowed sentinel, sent after them at the same priority, and no weights)."""
+    folder = tmp_path / "tls"
+    assert cli.main(["secrets", "init", str(folder), "--tls"]) == 0
+    monkeypatch.setenv(auth.ENV, str(folder))
+    at_a, at_b = (f"tls/127.0.0.1:{free_port()}" for _ in range(2))
+    config = str(folder / "router.json5")
+    with bus.open_session("router", listen=[at_a], config_file=config), \
+            bus.open_session("router", listen=[at_b], connect=[at_a], config_file=config), \
+            client(at_a, "learner") as learner, client(at_a, "operator") as operator, \
+            client(at_b, "actor") as actor, client(at_b, "actor") as rogue:
+        transitions = bus.Inbox(learner, bus.transitions_key("ptz"))
+        seen_weights, seen_stats = (bus.Inbox(operator, key) for key in (bus.weights_key("ptz"), bus.stats_key("ptz")))
+        weights = bus.WeightsSubscriber(actor, "ptz")
+        publisher = bus.WeightsPublisher(learner, "ptz")
+        assert publisher.wait_for_subscribers(10), "the learner never saw the actor's subscriber across the mesh"
+
+        def arrived() -> bool:
+            publisher.publish(tiny_weights(1, "mesh.0"))  # DROP, latest-only: again until it is there (bounded)
+            return weights.poll() is not None
+        wait_until(arrived, 10, "weights from A on B")
+        experience = bus.declare_publisher(actor, bus.transitions_key("ptz", "actor-b"))
+        assert bus.wait_for_subscribers(experience, 10)
+        experience.put(b"experience")
+        assert transitions.get_raw(timeout=10)[0] == bus.transitions_key("ptz", "actor-b")
+        while seen_weights.get_raw(timeout=0) is not None:  # the learner's own weights, seen by the operator
+            pass
+        rogue_weights = bus.declare_publisher(rogue, bus.weights_key("ptz"))
+        assert bus.wait_for_subscribers(rogue_weights, 10)
+        rogue_weights.put(tiny_weights(10**6, "rogue").encode())
+        rogue.put(bus.stats_key("ptz", "actor-rogue"), wire.Stats(component="actor-rogue", values={"n": 1}).encode(),
+                  priority=bus.QOS["weights"].priority, congestion_control=zenoh.CongestionControl.BLOCK)
+        sentinel = seen_stats.get(timeout=10)
+        assert sentinel is not None and sentinel.component == "actor-rogue"
+        assert seen_weights.qsize() == 0, "the rogue's weights crossed the mesh"
+        for x in (rogue_weights, experience):
+            x.undeclare()
+        for x in (publisher, weights, transitions, seen_weights, seen_stats):
+            x.close()
+
+
 @pytest.mark.timeout(200)
 def test_authenticated_up_learns_to_a_first_evaluation(tmp_path, small_ptz_capture):
     """`facefind up` writes RUN/secrets and its router requires them (a client without is refused), and the

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import textwrap
@@ -23,15 +22,11 @@ import zenoh
 
 from facefind_common.transport import bus
 from facefind_common.transport.wire import Control, DecodeCounter, Transitions, Weights
+from facefind_common.utils.net import free_port
 
 REPO = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.timeout(60)
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def wait_for(condition: Callable[[], bool], timeout: float = 5.0, interval: float = 0.005) -> bool:
@@ -100,6 +95,22 @@ def test_key_space():
                 lambda: bus.control_key("arm", "*"), lambda: bus.alive_key("arm", "$x")):
         with pytest.raises(ValueError):
             bad()
+
+
+def test_keys_read_back_and_the_access_control_patterns_cover_them():
+    from facefind_common.transport import auth, keys
+
+    assert keys.split_key(bus.transitions_key("arm", "a0")) == ("arm", "transitions", "a0")
+    assert keys.split_key(bus.eval_key("ptz")) == ("ptz", "eval", "")
+    assert keys.split_key("facefind/bench/transitions/a0") is None and keys.split_key("other/arm/eval") is None
+    assert keys.is_weights_key(bus.weights_key("ptz")) and not keys.is_weights_key(bus.weights_latest_key("ptz"))
+    assert keys.find_key() == "facefind/ptz/bridge/find"
+    # The ACL is generated from the same key space: each pattern selects the concrete keys of its kind.
+    for pattern, key in ((f"{auth.TRANSITIONS}/*", bus.transitions_key("arm", "actor-0")),
+                         (auth.WEIGHTS_LATEST, bus.weights_latest_key("ptz")), (auth.EVAL, bus.eval_key("arm")),
+                         (auth.CONTROL[1], bus.control_key("ptz", "bridge")), (auth.FIND, keys.find_key()),
+                         (f"{auth.ALIVE}/*", bus.alive_key("arm", "learner")), (auth.EVERYTHING, bus.stats_key("arm"))):
+        assert zenoh.KeyExpr(pattern).includes(zenoh.KeyExpr(key)), (pattern, key)
 
 
 def test_every_key_kind_has_a_qos():

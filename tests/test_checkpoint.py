@@ -1,6 +1,7 @@
 import json
 import random
 import struct
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -8,7 +9,7 @@ import torch
 
 from facefind_common.rl import checkpoint as ckpt
 from facefind_common.rl.dqn import DQNConfig, DQNLearner
-from facefind_common.rl.network import QNetwork
+from facefind_common.rl.network import QNetwork, fingerprint
 from facefind_common.rl.replay_memory import Batch
 
 
@@ -125,16 +126,15 @@ def test_incompatible_config_is_refused_but_bookkeeping_may_change(tmp_path):
     assert ckpt.load(tmp_path, DQNLearner(longer), longer.to_dict(), DQNConfig.RESUME_MUTABLE) == {"env_steps": 5}
 
 
-def test_weights_message_round_trip_and_refusals():
-    src, dst = QNetwork(), QNetwork()
-    data = ckpt.encode_weights(src, version=17)
-    assert ckpt.decode_weights(data, dst) == 17
-    assert_same(params(dst), params(src))
-    with pytest.raises(ckpt.CheckpointError, match="fingerprint"):
-        ckpt.decode_weights(data, QNetwork(dueling=True))
-    for bad in (b"", b"\xff" * 16, data[:100], struct.pack("<Q", 2) + b"[]"):
-        with pytest.raises(ckpt.CheckpointError):
-            ckpt.decode_weights(bad, dst)
+def test_one_architecture_fingerprint_on_the_wire_and_on_disk(tmp_path):
+    # Weights.arch is what a checkpoint stores; the shipped files keep the format they were written in.
+    from facefind_common.transport import wire
+
+    net = QNetwork()
+    assert wire.Weights.from_state_dict(net.state_dict(), version=1, run="r").arch == fingerprint(net)
+    assert fingerprint(net) != fingerprint(QNetwork(dueling=True))
+    shipped = Path(ckpt.__file__).resolve().parents[1] / "pretrained" / "arm.safetensors"
+    assert ckpt.read(shipped)[1]["fingerprint"] == fingerprint(net) == "444c88401adb44e2"
 
 
 def test_restored_optimiser_state_takes_the_parameter_layout(tmp_path):

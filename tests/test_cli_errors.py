@@ -180,8 +180,9 @@ def test_person_ids_match_the_sim():
     from facefind_common.sim.persons import N_PERSONS
 
     assert cliargs.N_PERSONS == N_PERSONS
-    for text in ("0", "0-4,7", "3, 5", "0-23"):
-        assert cliargs.parse_person_ids(text) == parse_persons(text)
+    assert parse_persons("0-4,7") == (0, 1, 2, 3, 4, 7)
+    with pytest.raises(ValueError, match=f"person {N_PERSONS} does not exist"):
+        parse_persons(f"0-{N_PERSONS}")  # the one parser: ids past the sim's persons are refused everywhere
 
 
 def test_an_unexpected_exception_says_it_is_a_bug(capsys):

@@ -24,7 +24,7 @@ SCALE = 0.05  # moves run 20x faster than on the camera
 
 @pytest.fixture(scope="module")
 def emu():
-    with CameraEmulator(EmulatorConfig(time_scale=SCALE, width=320, height=240, fps=30)) as e:
+    with CameraEmulator(EmulatorConfig(time_scale=SCALE, width=320, height=240, fps=30, fault_api=True)) as e:
         yield e
 
 

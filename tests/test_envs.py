@@ -196,3 +196,24 @@ def test_info_face_is_the_box_as_fractions_of_the_recorded_frame(tmp_path):
     _, info = make_replay_env(make_capture(tmp_path / "bare.mcap", g, centred_at((4, 4), scale=1.0))).reset(
         options={"start": g.flat((4, 4))})
     assert info["face_box"] == (10, 10, 30, 30) and info["face"] is None
+
+
+def test_several_captures_train_as_one(tmp_path):
+    """load_all puts the scenes of several captures side by side; the replay env selects across them; a
+    (person, variant) in two files, or another grid, is refused."""
+    grid = small_ptz_grid()
+    a = make_capture(tmp_path / "a.mcap", grid, centred_at((4, 4)), scenes=[{"person": 0, "variant": 0}])
+    b = make_capture(tmp_path / "b.mcap", grid, centred_at((2, 6)),
+                     scenes=[{"person": 1, "variant": 0}, {"person": 1, "variant": 1}])
+    data = ds.load_all([a, b])
+    assert data.n_scenes == 3 and [s["person"] for s in data.meta["scenes"]] == [0, 1, 1]
+    assert np.array_equal(data.states[1:], ds.load(b).states)
+    assert np.array_equal(data.ratio[0], ds.load(a).ratio[0], equal_nan=True)
+    env = make_replay_env([a, b], persons=[1], variants=[1])
+    assert env.unwrapped.world.scenes == [{"person": 1, "variant": 1}]
+    with pytest.raises(ds.DatasetError, match="person 1 variant 0 is in"):
+        ds.load_all([b, b])
+    other = make_capture(tmp_path / "c.mcap", small_ptz_grid(7), centred_at((3, 3)),
+                         scenes=[{"person": 5, "variant": 0}])
+    with pytest.raises(ds.DatasetError, match="cannot join"):
+        ds.load_all([a, other])

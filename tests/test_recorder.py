@@ -442,11 +442,11 @@ def test_recorder_cli_refuses_bad_arguments():
                 ["--max-total-mb", "100", "--rotate-mb", "0"], ["--progress-every", "-1"]):
         with pytest.raises(SystemExit), contextlib.redirect_stderr(io.StringIO()):
             parse_args(bad)
-    cfg = parse_args(["--rig", "ptz", "--rotate-mb", "0", "--no-mirrors"])
+    cfg = parse_args(["--rig", "ptz", "--rotate-mb", "0", "--max-total-mb", "0", "--no-mirrors"])
     assert cfg.key == "facefind/ptz/**" and cfg.rotate_mb is None and not cfg.mirrors
     assert cfg.presence_rigs == ("ptz",) and parse_args([]).presence_rigs == wire.RIGS
     d = parse_args([])
-    assert (d.weights_every_s, d.max_total_mb, d.rotate_mb, d.progress_every_s) == (120.0, None, 1024.0, 30.0)
+    assert (d.weights_every_s, d.max_total_mb, d.rotate_mb, d.progress_every_s) == (120.0, 2048.0, 512.0, 30.0)
     assert parse_args(["--weights-every", "all"]).weights_every_s is None
     assert parse_args(["--weights-every", "0"]).weights_every_s is None
     assert parse_args(["--weights-every", "30"]).weights_every_s == 30.0

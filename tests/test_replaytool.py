@@ -21,6 +21,7 @@ import zenoh
 from netutil import free_port
 from PIL import Image
 
+from facefind_common.core.mdp import TAU
 from facefind_common.ops import replaytool
 from facefind_common.recording import mcaplog
 from facefind_common.recording.mcaplog import LoggedMessage, McapLogWriter
@@ -178,8 +179,9 @@ def weights_recording(path: Path) -> list[bytes]:
                 full.append(payload)
             assert w.write_json(key + "/header", weights_header(msg, len(payload), kept),
                                 mcaplog.WEIGHTS_HEADER_SCHEMA_NAME, publish_ns=t, recv_ns=t)
-        nan = msgpack.packb({"t": "weights", "v": 1, "ts": BASE_NS + 9_000_000, "version": 9, "run": "r1",
-                             "arch": "a", "dtype": "float32", "tensors": save({"w": np.full(4, np.nan, np.float32)})})
+        nan = msgpack.packb({"t": "weights", "v": wire.Weights.VERSION, "ts": BASE_NS + 9_000_000, "version": 9,
+                             "run": "r1", "arch": "a", "dtype": "float32",
+                             "tensors": save({"w": np.full(4, np.nan, np.float32)})})  # valid but for the NaN
         assert w.write(key, nan, recv_ns=BASE_NS + 9_000_000)
     with McapLogWriter(path, wire.SCHEMAS) as w:  # the next file (-0001): header-only versions, no tensors
         for v in (6, 7):
@@ -386,8 +388,11 @@ def test_inspect_episode_exports_png_and_gif(tmp_path):
         r, c = divmod(k, 7)
         return rgb[r * tile_h:r * tile_h + 168, c * tile_w:c * tile_w + 168]
 
+    keep = np.ones((168, 168), bool)  # outside the image centre's cross and the tau circle drawn over it
+    r = int(TAU * 2 * 168) + 2
+    keep[84 - r:84 + r, 84 - r:84 + r] = False
     for k in (0, 12, 13, 20):
-        assert np.array_equal(tile(k)[..., 0], np.kron(frames[k], np.ones((2, 2), np.uint8))), k
+        assert np.array_equal(tile(k)[..., 0][keep], np.kron(frames[k], np.ones((2, 2), np.uint8))[keep]), k
     for k in (5, 16):
         green = (tile(k)[..., 1] > 200) & (tile(k)[..., 0] < 50)
         assert green[42, 42:126].all() and green[42:126, 42].all(), k  # the box's top and left edges

@@ -18,8 +18,10 @@ over from the current position and the older command completes at once; a relati
 the current target; Reset runs for a full sweep's time and ends at home.
 
 Video: GET /stream.mjpg (multipart/x-mixed-replace, what cv2.VideoCapture reads), /snapshot.jpg.
-Control (same HTTP port): GET /state (JSON), POST /inject?fault=drop&count=2[&match=ack][&seconds=0.5]
-[&code=0x41], POST /clear. In process: CameraEmulator.inject(fault, count, ...).
+Control (same HTTP port): GET /state (JSON); with `--faults` (EmulatorConfig.fault_api) also POST
+/inject?fault=drop&count=2[&match=ack][&seconds=0.5][&code=0x41] and POST /clear. Without it there is no
+fault endpoint (404): like VISCA itself, it has no authentication, so anyone who reaches the port could
+break the camera's replies (docs/security.md). In process: CameraEmulator.inject(fault, count, ...).
 
 FrameSource: any callable frame_fn(pan_rad, tilt_rad) -> HxWx3 uint8 RGB, a function of the pose. One
 producer thread sends frames at `fps` while someone watches; it calls frame_fn only when the pose changed
@@ -118,6 +120,7 @@ class EmulatorConfig:
     tcp_port: int | None = 0  # raw VISCA over TCP
     udp_port: int | None = 0  # VISCA over IP, Sony header
     http_port: int | None = 0  # MJPEG video and the control API
+    fault_api: bool = False  # POST /inject and /clear on the HTTP port (--faults); off: no way in over the network
     baud: int = 9600  # pacing of the serial port; 0 = unpaced
     time_scale: float = 1.0  # multiplies every modelled duration; 0 = moves finish at once
     width: int = 640
@@ -905,7 +908,9 @@ def _handler_for(video: _VideoServer):
             parts = urllib.parse.urlsplit(self.path)
             query = dict(urllib.parse.parse_qsl(parts.query))
             try:
-                if parts.path == "/inject":
+                if not video.emulator.config.fault_api:
+                    self._json(404, {"error": f"no such path {parts.path} (fault injection needs --faults)"})
+                elif parts.path == "/inject":
                     fault = video.emulator.inject(
                         query.get("fault", ""), int(query.get("count", "1")), match=query.get("match", "any"),
                         seconds=float(query.get("seconds", "0.2")), code=int(query.get("code", "0x41"), 0))
@@ -1087,7 +1092,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "at is always rendered at the next frame")
     p.add_argument("--jpeg-quality", type=int, default=80)
     p.add_argument("--scene", default="pattern", choices=("pattern", "face"))
-    g = p.add_argument_group("fault injection at start (the control API adds more at run time)")
+    g = p.add_argument_group("fault injection at start (with --faults, the control API adds more at run time)")
+    g.add_argument("--faults", action="store_true",
+                   help="serve POST /inject and /clear on the HTTP port (tests; anyone who reaches the port "
+                        "can use them: never on a shared network)")
     g.add_argument("--drop-replies", type=int, default=0, metavar="N", help="drop the next N replies")
     g.add_argument("--delay-replies", type=int, default=0, metavar="N", help="delay the next N replies")
     g.add_argument("--delay-s", type=float, default=0.2, help="delay per delayed reply")
@@ -1116,7 +1124,7 @@ def main(argv: list[str] | None = None, frame_fn=None) -> int:
         model=MODELS[args.model], address=args.address, host=args.host, serial_port=args.serial_port,
         tcp_port=args.tcp_port, udp_port=args.udp_port, http_port=args.http_port, baud=args.baud,
         time_scale=args.time_scale, width=width, height=height, fps=args.fps, motion_fps=args.motion_fps,
-        jpeg_quality=args.jpeg_quality, scene=args.scene)
+        jpeg_quality=args.jpeg_quality, scene=args.scene, fault_api=args.faults)
     emulator = CameraEmulator(cfg, frame_fn=frame_fn)
     for fault, count, params in (("drop", args.drop_replies, {}),
                                  ("delay", args.delay_replies, {"seconds": args.delay_s}),

@@ -7,7 +7,7 @@ into the 84x84 state and the detection into the reward.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 
 import cv2
 import numpy as np
@@ -136,13 +136,6 @@ def to_state(rgb: np.ndarray) -> np.ndarray:
     """Section 2.1: RGB -> grayscale -> 84x84, uint8."""
     gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY) if rgb.ndim == 3 else rgb
     return cv2.resize(gray, (STATE_SIZE, STATE_SIZE), interpolation=cv2.INTER_AREA)
-
-
-@dataclass(frozen=True)
-class MDPConfig:
-    tau: float = TAU
-    max_steps: int = MAX_STEPS
-    detector: DetectorConfig = field(default_factory=DetectorConfig)
 
 
 def short_action_label(rig: str | None, action: int) -> str:

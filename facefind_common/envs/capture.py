@@ -10,6 +10,7 @@ import multiprocessing as mp
 import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -18,6 +19,10 @@ from facefind_common import __version__
 from facefind_common.core.grid import PoseGrid, grid_for
 from facefind_common.core.mdp import DetectorConfig, FaceDetector, to_state
 from facefind_common.envs import dataset
+from facefind_common.utils.cliargs import parse_person_ids
+
+if TYPE_CHECKING:  # importing facefind_common.sim loads pybullet, whose banner would reach every --help
+    from facefind_common.sim.randomise import Randomisation, SceneDraw
 
 
 @dataclass(frozen=True)
@@ -30,6 +35,8 @@ class CaptureSpec:
     height: int | None = None
     jpeg: bool = False
     detector: DetectorConfig = DetectorConfig()
+    randomise: Randomisation | None = None  # sim/randomise.py: one draw per scene, fixed by seed
+    seed: int = 0
 
     @property
     def grid(self) -> PoseGrid:
@@ -43,11 +50,26 @@ class CaptureSpec:
         from facefind_common import sim
 
         d = asdict(self)
+        if self.randomise is None or not self.randomise.active:  # unrandomised captures keep their hash
+            d.pop("randomise")
+            d.pop("seed")
         d["scene_version"] = getattr(sim, "SCENE_VERSION", 1)  # a scene change invalidates old captures
         return d
 
     def default_path(self, root: Path = Path("data/captures")) -> Path:
         return root / f"{self.rig}-{dataset.params_hash(self.params())}.mcap"
+
+
+def scene_draw_for(spec: CaptureSpec, scene_idx: int) -> SceneDraw | None:
+    """The randomisation draw of one scene: seeded by (seed, person, variant), the person's look by (seed,
+    person) alone, so a person wears the same in both variants and chunks rendered anywhere agree."""
+    if spec.randomise is None or not spec.randomise.active:
+        return None
+    scene = spec.scenes[scene_idx]
+    from facefind_common.sim.randomise import scene_draw
+
+    return scene_draw(spec.randomise, np.random.default_rng([spec.seed, scene["person"], scene["variant"]]),
+                      np.random.default_rng([spec.seed, scene["person"]]))
 
 
 _worker_rigs: dict = {}
@@ -63,24 +85,32 @@ def _render_chunk(args):
         _worker_detector = FaceDetector(spec.detector)
     scene = spec.scenes[scene_idx]
     key = (spec.rig, scene["person"], scene["variant"], spec.width, spec.height)
+    draw = scene_draw_for(spec, scene_idx)
     if key not in _worker_rigs:
-        _worker_rigs[key] = sim.make_rig(spec.rig, scene["person"], scene["variant"], spec.width, spec.height)
+        _worker_rigs[key] = sim.make_rig(spec.rig, scene["person"], scene["variant"], spec.width, spec.height,
+                                         draw=draw if draw is not None and spec.randomise.changes_scene else None)
     rig = _worker_rigs[key]
     grid = spec.grid
     out = []
     for flat in flat_indices:
         pose = grid.pose(grid.unflat(flat))
         frame = rig.render(pose)
-        det = _worker_detector.detect(frame.rgb)
+        rgb = frame.rgb
+        if draw is not None:  # the camera's side (noise, blur, JPEG, exposure): per pose, from the seed
+            rng = np.random.default_rng([spec.seed, scene["person"], scene["variant"], int(flat)])
+            from facefind_common.sim.randomise import apply_image
+
+            rgb = apply_image(rgb, draw, rng)
+        det = _worker_detector.detect(rgb)
         rec = {
             "scene": scene_idx, "index": int(flat), "pose": list(pose.values()),
-            "state": to_state(frame.rgb).tobytes(),
+            "state": to_state(rgb).tobytes(),
             "ratio": None if det is None else float(det.ratio),
             "box": None if det is None else list(det.box),
             "parts": int(frame.parts),
         }
         if spec.jpeg:
-            ok, buf = cv2.imencode(".jpg", cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 90])
+            ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 90])
             rec["jpeg"] = buf.tobytes()
         out.append(rec)
     return out
@@ -121,6 +151,8 @@ def capture(spec: CaptureSpec, out: Path | None = None, *, workers: int | None =
         "persons": {str(p): sim.person_spec(p) for p in spec.persons},
         "parts": list(sim.PARTS), "detector": spec.detector.to_dict(), "camera": camera,
         "params": params, "params_hash": phash,
+        **({"scene_draws": [scene_draw_for(spec, s).to_dict() for s in range(len(spec.scenes))]}
+           if spec.randomise is not None and spec.randomise.active else {}),
     }
     chunk = 64
     jobs = [(spec, s, list(range(i, min(i + chunk, grid.size))))
@@ -149,20 +181,8 @@ def capture(spec: CaptureSpec, out: Path | None = None, *, workers: int | None =
 
 
 def parse_persons(text: str) -> tuple[int, ...]:
-    """'0-4,7' -> (0, 1, 2, 3, 4, 7)."""
-    out: list[int] = []
-    for part in text.split(","):
-        part = part.strip()
-        if not part:
-            continue
-        if "-" in part:
-            a, b = part.split("-", 1)
-            out.extend(range(int(a), int(b) + 1))
-        else:
-            out.append(int(part))
-    if not out:
-        raise ValueError(f"no persons in {text!r}")
-    return tuple(dict.fromkeys(out))
+    """'0-4,7' -> (0, 1, 2, 3, 4, 7); the one parser is cliargs.parse_person_ids (ValueError says what is wrong)."""
+    return parse_person_ids(text)
 
 
 def format_persons(persons) -> str:

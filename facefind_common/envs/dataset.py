@@ -180,6 +180,36 @@ def load(path: Path, *, jpeg: bool = False, use_cache: bool = True) -> CaptureDa
     return data
 
 
+def load_all(paths, *, jpeg: bool = False) -> CaptureData:
+    """One capture, or several of one rig and grid as one: their scenes side by side (training on sim and
+    real-photo captures together). A (person, variant) in two of them is refused: scenes are selected by it."""
+    paths = [paths] if isinstance(paths, str | Path) else list(paths)
+    datas = [load(Path(p), jpeg=jpeg) for p in paths]
+    if len(datas) == 1:
+        return datas[0]
+    first = datas[0]
+    seen: dict[tuple[int, int], Path] = {}
+    for d in datas:
+        if d.meta["rig"] != first.meta["rig"] or d.meta["grid"] != first.meta["grid"]:
+            raise DatasetError(f"{d.path}: a {d.meta['rig']} capture on grid {d.grid.shape} cannot join "
+                               f"{first.path} ({first.meta['rig']}, grid {first.grid.shape})")
+        for s in d.meta["scenes"]:
+            key = (int(s["person"]), int(s.get("variant", 0)))
+            if key in seen:
+                raise DatasetError(f"{d.path}: person {key[0]} variant {key[1]} is in {seen[key]} too")
+            seen[key] = d.path
+    meta = {**first.meta, "scenes": [s for d in datas for s in d.meta["scenes"]],
+            "persons": {k: v for d in datas for k, v in d.meta.get("persons", {}).items()},
+            "merged_from": [{"path": str(d.path), "params_hash": d.meta.get("params_hash")} for d in datas]}
+    jpegs = {}
+    offset = 0
+    for d in datas:
+        jpegs.update({(s + offset, i): b for (s, i), b in d.jpegs.items()})
+        offset += d.n_scenes
+    return CaptureData(meta, *(np.concatenate([getattr(d, k) for d in datas]) for k in
+                               ("states", "ratio", "boxes", "parts")), first.path, jpegs)
+
+
 def _load_mcap(path: Path, meta: dict, jpeg: bool) -> CaptureData:
     from mcap.reader import make_reader
 

@@ -10,11 +10,11 @@ does not decode as Weights, and says which versions were which (`facefind inspec
 
 replay --train: training from a recording. With `--run-dir DIR` it starts its own router and a
 `services.learner` (the same command line `facefind up` runs) and replays the recording's transitions into
-it; without, it feeds a learner already on the bus. Either way it paces by the learner's ingest credit, as
-actors do (services.actor.Actor.throttled): the learner's Stats say how many transitions it can use
-(`wanted_transitions`) and how many it has (`inserted`), and a segment goes out only while
-max(inserted, inserted at start + steps sent) < wanted, so the learner's inbox never overflows and a fast
-replay trains at the learner's pace.
+it; without, it feeds a learner already on the bus. Either way it paces by the learner's ingest credit with
+the rule actors use (transport/credit.py): the learner's Stats say how many transitions it can use
+(`wanted_transitions`) and how many it has (`inserted`), and a segment goes out only while the steps sent
+and not yet inserted stay below wanted - inserted, so the learner's inbox never overflows and a fast replay
+trains at the learner's pace.
 
 inspect: channels, counts, rates, time span, recorder drops, episodes (EpisodeStats) and success rate over
 time, for finished and truncated files alike (readers stop at the first incomplete record and say how many
@@ -29,7 +29,6 @@ import fnmatch
 import json
 import math
 import signal
-import socket
 import sys
 import threading
 import time
@@ -42,11 +41,19 @@ from typing import Any
 import numpy as np
 
 from facefind_common.recording import mcaplog
+from facefind_common.recording.episodes import (  # noqa: F401 - EpisodeFrames, annotated_frames: also ops.find's
+    EpisodeFrames,
+    annotated_frames,
+    episode_strip,
+    join_segments,
+)
 from facefind_common.recording.mcaplog import GENERIC_ENCODING, LoggedMessage
-from facefind_common.transport import wire
+from facefind_common.transport import keys, wire
+from facefind_common.transport.credit import IngestCredit
+from facefind_common.utils.net import free_port
 
 BUS_ENCODINGS = ("msgpack", GENERIC_ENCODING)  # what travelled on the bus; JSON channels are recorder-made
-HEADER_SUFFIX = "/header"  # <weights key>/header: the recorder's facefind.WeightsHeader records
+HEADER_SUFFIX = keys.weights_header_topic("")  # "/header": <weights key>/header, the WeightsHeader records
 
 
 class ReplayError(RuntimeError):
@@ -105,11 +112,6 @@ def topic_matcher(patterns: Iterable[str]) -> Callable[[str], bool]:
     return match
 
 
-def is_weights_topic(topic: str) -> bool:
-    parts = topic.split("/")
-    return len(parts) == 3 and parts[0] == "facefind" and parts[2] == "weights"
-
-
 def bus_messages(files: list[Path], topics: Iterable[str] = (), start_s: float | None = None,
                  end_s: float | None = None) -> tuple[list[str], Callable[[], Iterator[LoggedMessage]]]:
     """(selected topics, a function iterating their messages in file order) with log time in [start, end)
@@ -128,7 +130,7 @@ def bus_messages(files: list[Path], topics: Iterable[str] = (), start_s: float |
     end_ns = None if end_s is None else origin + int(end_s * 1e9)
 
     # Header records of every weights key the patterns select, also one whose tensors no file holds.
-    headers = {f"facefind/{rig}/weights{HEADER_SUFFIX}" for rig in wire.RIGS if match(f"facefind/{rig}/weights")}
+    headers = {keys.weights_header_topic(keys.weights_key(rig)) for rig in wire.RIGS if match(keys.weights_key(rig))}
 
     def messages() -> Iterator[LoggedMessage]:
         for path in files:
@@ -189,11 +191,12 @@ class LearnerCredit:
         self.sent = 0  # steps sent to this incarnation
         self.sent_total = 0
         self.throttled_s = 0.0
+        self.credit = IngestCredit(split=False)  # the one credit rule (transport/credit.py); we feed alone
         self._last_stats = time.monotonic()
 
     def _take(self, msg: wire.Stats) -> None:
         v = msg.values
-        if "wanted_transitions" not in v or "inserted" not in v:
+        if not IngestCredit.carries_credit(v):
             return
         self.values = v
         self._last_stats = time.monotonic()
@@ -201,6 +204,8 @@ class LearnerCredit:
         if run != self.run:  # first reading, or a restarted learner (a new incarnation counts from 0)
             self.run, self.inserted0, self.sent = run, int(v["inserted"]), 0
         self.wanted, self.inserted = int(v["wanted_transitions"]), int(v["inserted"])
+        # Sent to this incarnation and not inserted yet: the learner's `inserted` cannot count it.
+        self.credit.read(v, pending=max(0, self.inserted0 + self.sent - self.inserted))
 
     def poll(self, timeout: float) -> None:
         first = self._stats.get(timeout)
@@ -211,9 +216,7 @@ class LearnerCredit:
         return "learner" in self.members.live
 
     def allowed(self) -> bool:
-        if self.wanted is None or not self.present():
-            return False
-        return max(self.inserted, self.inserted0 + self.sent) < self.wanted
+        return self.present() and self.credit.allows()
 
     def _check_alive(self, since: float) -> None:
         reason = self.abort() if self.abort is not None else None
@@ -243,6 +246,7 @@ class LearnerCredit:
             self._check_alive(t0)
             self.poll(0.05)
         self.throttled_s += time.monotonic() - t0
+        self.credit.spend(n_steps)
         self.sent += n_steps
         self.sent_total += n_steps
         return True
@@ -321,7 +325,7 @@ def weights_in(files: list[Path]) -> dict[str, WeightsVersions]:
         for m in mcaplog.iter_messages(path):  # a topic filter would not save the decompression
             if m.schema_name == mcaplog.WEIGHTS_HEADER_SCHEMA_NAME and m.topic.endswith(HEADER_SUFFIX):
                 out.setdefault(m.topic[:-len(HEADER_SUFFIX)], WeightsVersions()).take_header(m.data)
-            elif m.message_encoding in BUS_ENCODINGS and is_weights_topic(m.topic):
+            elif m.message_encoding in BUS_ENCODINGS and keys.is_weights_key(m.topic):
                 out.setdefault(m.topic, WeightsVersions()).take_full(m.data)
     return out
 
@@ -353,11 +357,6 @@ def _publisher(session: Any, key: str, keep_order: bool) -> Any:
         return session.declare_publisher(key)
 
 
-def _is_transitions(topic: str) -> bool:
-    parts = topic.split("/")
-    return len(parts) >= 3 and parts[2] == "transitions"
-
-
 def replay(session: Any, files: list[Path], *, topics: Iterable[str] = (), start_s: float | None = None,
            end_s: float | None = None, speed: float = 1.0, loops: int = 1, credit: LearnerCredit | None = None,
            wait_s: float = 2.0, keep_order: bool = False, stop: threading.Event | None = None,
@@ -385,10 +384,10 @@ def replay(session: Any, files: list[Path], *, topics: Iterable[str] = (), start
                 if m.schema_name == mcaplog.WEIGHTS_HEADER_SCHEMA_NAME:  # not a bus message: what went out
                     report.weights.setdefault(m.topic[:-len(HEADER_SUFFIX)], WeightsVersions()).take_header(m.data)
                     continue
-                if (is_weights_topic(m.topic) and m.message_encoding in BUS_ENCODINGS
+                if (keys.is_weights_key(m.topic) and m.message_encoding in BUS_ENCODINGS
                         and report.weights.setdefault(m.topic, WeightsVersions()).take_full(m.data) is None):
                     continue  # never send a broken Weights
-                if credit is not None and _is_transitions(m.topic):
+                if credit is not None and keys.is_transitions_key(m.topic):
                     try:
                         n_steps = wire.decode(m.data, expect=wire.Transitions).n_steps
                     except wire.WireError:
@@ -410,19 +409,14 @@ def replay(session: Any, files: list[Path], *, topics: Iterable[str] = (), start
     return report
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
 
 def recorded_rigs(files: list[Path]) -> set[str]:
     rigs = set()
     for path in files:
         for topic in file_overview(path)[0]:
-            parts = topic.split("/")
-            if _is_transitions(topic) and parts[1] in wire.RIGS:
-                rigs.add(parts[1])
+            parsed = keys.split_key(topic)
+            if parsed is not None and parsed[1] == keys.TRANSITIONS:
+                rigs.add(parsed[0])
     return rigs
 
 
@@ -485,7 +479,7 @@ def _replay_or_train(args: argparse.Namespace, files: list[Path], speed: float |
     if args.topic:
         match = topic_matcher(args.topic)
         topics = [t for t in sorted(set().union(*(file_overview(f)[0] for f in files)))
-                  if _is_transitions(t) and t.split("/")[1] == rig and match(t)]
+                  if (p := keys.split_key(t)) is not None and p[:2] == (rig, keys.TRANSITIONS) and match(t)]
         if not topics:
             print("facefind replay --train: no transitions topic matches --topic", file=sys.stderr)
             return 2
@@ -500,7 +494,7 @@ def _train(args: argparse.Namespace, files: list[Path], rig: str, topics: list[s
     children: list[Child] = []
     try:
         if args.run_dir is not None:
-            endpoint = f"tcp/127.0.0.1:{args.port or _free_port()}"
+            endpoint = f"tcp/127.0.0.1:{args.port or free_port()}"
             logs = args.run_dir / "logs"
             logs.mkdir(parents=True, exist_ok=True)
             children.append(Child("router", service_argv("services.router", "--listen", endpoint),
@@ -720,20 +714,6 @@ def format_inspection(info: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-@dataclass
-class EpisodeFrames:
-    rig: str
-    actor: str
-    episode: int
-    frames: np.ndarray  # (T+1, 84, 84) uint8
-    actions: np.ndarray  # (T,)
-    rewards: np.ndarray  # (T,)
-    terminated: bool
-    truncated: bool
-    faces: np.ndarray | None  # (T+1, 4) x, y, w, h in [0, 1], NaN where no face; None if not recorded
-    complete: bool  # False: the recording lacks the episode's end (or a middle segment)
-
-
 def find_episode(files: list[Path], episode: int, actor: str | None = None, rig: str | None = None
                  ) -> EpisodeFrames:
     """The frames of one episode, joined from its Transitions segments (a cut episode goes on in the next
@@ -767,74 +747,17 @@ def find_episode(files: list[Path], episode: int, actor: str | None = None, rig:
             break
     if not chain:
         raise ValueError(f"episode {episode} of {rig_}/{actor_}: no segment starts at step 0")
-    last = chain[-1]
-    frames = np.concatenate([chain[0].frames] + [s.frames[1:] for s in chain[1:]])
-    faces = None
-    if all(getattr(s, "faces", None) is not None for s in chain):
-        faces = np.concatenate([np.asarray(chain[0].faces)] + [np.asarray(s.faces)[1:] for s in chain[1:]])
-    return EpisodeFrames(rig_, actor_, episode, frames, np.concatenate([s.actions for s in chain]),
-                         np.concatenate([s.rewards for s in chain]), bool(last.terminated[-1]),
-                         bool(last.truncated[-1]), faces, bool(last.terminated[-1] or last.truncated[-1]))
-
-
-def _font(size: int) -> Any:
-    from PIL import ImageFont
-
-    try:
-        return ImageFont.load_default(size=size)
-    except TypeError:  # Pillow < 10.1: a fixed bitmap font
-        return ImageFont.load_default()
-
-
-def annotated_frames(ep: EpisodeFrames, scale: int = 3) -> list[Any]:
-    """One PIL image per frame: the frame upscaled (nearest), the face box if recorded, and a caption with
-    the step, the action taken from this frame and the reward it earned (the last frame: how it ended)."""
-    from PIL import Image, ImageDraw
-
-    from facefind_common.core.mdp import short_action_label
-
-    size = 84 * scale
-    caption_h = 3 * (4 * scale + 4) + 6
-    font = _font(4 * scale)
-    images = []
-    total = 0.0
-    for i, frame in enumerate(ep.frames):
-        img = Image.new("RGB", (size, size + caption_h), (255, 255, 255))
-        img.paste(Image.fromarray(np.asarray(frame, np.uint8), "L").resize((size, size), Image.NEAREST).convert("RGB"))
-        draw = ImageDraw.Draw(img)
-        if ep.faces is not None and i < len(ep.faces) and np.isfinite(ep.faces[i]).all():
-            x, y, w, h = (float(v) * size for v in ep.faces[i])
-            draw.rectangle([x, y, x + w, y + h], outline=(0, 220, 0), width=max(1, scale))
-        if i < len(ep.actions):
-            a = int(ep.actions[i])
-            total += float(ep.rewards[i])
-            text = [f"t={i}", short_action_label(ep.rig, a), f"reward {float(ep.rewards[i]):+.2f}"]
-        else:
-            end = "terminated" if ep.terminated else "truncated" if ep.truncated else "(recording ends)"
-            text = [f"t={i}  {end}", f"return {total:+.2f}", ""]
-        for row, line in enumerate(text):
-            draw.text((3, size + 3 + row * (4 * scale + 4)), line, fill=(0, 0, 0), font=font)
-        images.append(img)
-    return images
+    return join_segments(chain)
 
 
 def export_episode(ep: EpisodeFrames, out_dir: Path, scale: int = 3, cols: int = 7, frame_ms: int = 600
                    ) -> dict[str, Path]:
     """Writes <out>/<rig>-<actor>-episode-<N>.png (a strip, `cols` frames a row), .gif and .json."""
-    from PIL import Image
-
     out_dir.mkdir(parents=True, exist_ok=True)
     stem = out_dir / f"{ep.rig}-{ep.actor}-episode-{ep.episode}"
     images = annotated_frames(ep, scale)
-    w, h = images[0].size
-    cols = max(1, min(cols, len(images)))
-    rows = math.ceil(len(images) / cols)
-    gap = 4
-    strip = Image.new("RGB", (cols * w + (cols - 1) * gap, rows * h + (rows - 1) * gap), (255, 255, 255))
-    for i, img in enumerate(images):
-        strip.paste(img, ((i % cols) * (w + gap), (i // cols) * (h + gap)))
     paths = {"png": stem.with_suffix(".png"), "gif": stem.with_suffix(".gif"), "json": stem.with_suffix(".json")}
-    strip.save(paths["png"])
+    episode_strip(images, cols).save(paths["png"])
     images[0].save(paths["gif"], save_all=True, append_images=images[1:], duration=frame_ms, loop=0)
     paths["json"].write_text(json.dumps({
         "rig": ep.rig, "actor": ep.actor, "episode": ep.episode, "steps": len(ep.actions),

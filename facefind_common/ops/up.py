@@ -26,6 +26,7 @@ from pathlib import Path
 from facefind_common.ops.status import StatusBoard
 from facefind_common.ops.supervise import RestartPolicy, Supervisor
 from facefind_common.transport import auth, bus
+from facefind_common.utils.net import free_port
 from facefind_common.utils.procs import service_argv
 
 
@@ -42,6 +43,7 @@ class UpConfig:
     until_success: float | None = None
     time_budget: float | None = None
     record: bool = True
+    record_max_mb: float = 2048.0  # the recorder's --max-total-mb (docs/recording.md)
     bridge: bool = True  # ptz: the bridge on the emulated camera, collecting as one more actor
     learner_args: list[str] = field(default_factory=list)
     eval_every: int = 5000
@@ -87,7 +89,8 @@ def commands(cfg: UpConfig, run_dir: Path, dataset: Path | None = None,
     out = {"router": service_argv("services.router", "--listen", endpoint,
                                   *(["-c", str(secrets / "router.json5")] if secrets else []))}
     if cfg.record:
-        out["recorder"] = service_argv("services.recorder", *rig, *c, "--out", str(run_dir / "recording"))
+        out["recorder"] = service_argv("services.recorder", *rig, *c, "--out", str(run_dir / "recording"),
+                                       "--max-total-mb", f"{cfg.record_max_mb:g}")
     if cfg.live_view_port is not None:  # ws://127.0.0.1:8765 in Foxglove or Lichtblick (docs/liveview.md)
         out["liveview"] = service_argv("services.liveview", *rig, *c, "--port", str(cfg.live_view_port))
     seed = [] if cfg.seed is None else ["--set", f"seed={cfg.seed}"]
@@ -122,15 +125,32 @@ def commands(cfg: UpConfig, run_dir: Path, dataset: Path | None = None,
     return out
 
 
+def port_taken(port: int, host: str = "127.0.0.1") -> bool:
+    """Something listens on host:port now (the live view's port: another `facefind up` on a shared machine)."""
+    import socket
+
+    with socket.socket() as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as the listener will: TIME_WAIT is no owner
+        try:
+            s.bind((host, port))
+        except OSError:
+            return True
+    return False
+
+
 def run(cfg: UpConfig) -> int:
     from facefind_common.envs.capture import parse_persons
     from facefind_common.rl.train import default_capture
 
+    if port_taken(cfg.port):  # say so now, not as a Zenoh timeout after the capture and five router restarts
+        print(f"facefind up: error: port {cfg.port} is taken (another facefind up, docker compose up or router?); "
+              "stop it or use --port N", file=sys.stderr, flush=True)
+        return 2
     run_dir = cfg.run_dir or Path("runs") / time.strftime("%Y%m%d-%H%M%S")
     (run_dir / "logs").mkdir(parents=True, exist_ok=True)
     secrets = run_dir / "secrets" if cfg.auth else None
-    if secrets is not None and not (secrets / "router.json5").exists():
-        auth.init_secrets(secrets)  # first use: one identity per role, the router's access control
+    if secrets is not None and not all((secrets / f"{r}.json").exists() for r in auth.ROLES):
+        auth.init_secrets(secrets)  # first use (or a role added since): one identity per role, the router's ACL
     child_env = {auth.ENV: str(secrets or "")}  # "": no auth, whatever the caller's environment says
     # The evaluator (and replay actors) need a capture: render it once, in the foreground, with a progress
     # bar (about a minute or two for one ptz person on 2 cores); later runs re-use it.
@@ -141,6 +161,9 @@ def run(cfg: UpConfig) -> int:
     # Another variant (the paper's test images) is its own capture of the evaluated persons only.
     eval_dataset = None if cfg.dataset or not cfg.eval_variant else default_capture(
         cfg.rig, parse_persons(cfg.eval_persons or cfg.persons), parse_persons(cfg.eval_variant))
+    if cfg.live_view_port is not None and port_taken(cfg.live_view_port):  # say the port it will really be on
+        taken, cfg.live_view_port = cfg.live_view_port, free_port()
+        print(f"facefind up: port {taken} is taken; the live view goes on port {cfg.live_view_port}", flush=True)
     cmds = commands(cfg, run_dir, dataset, eval_dataset)
     (run_dir / "up.json").write_text(json.dumps({"config": {k: str(v) for k, v in cfg.__dict__.items()},
                                                   "commands": cmds}, indent=2))

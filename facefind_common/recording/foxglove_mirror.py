@@ -48,16 +48,22 @@ JPEG_QUALITY = 80  # 480 bytes a frame for the 84x84 states, within 1 grey level
 # Topics
 
 
+def frame_topics(transitions_key: str) -> tuple[str, str, str]:
+    """A transitions key's three per-frame mirrors: <key>/image, <key>/annotations, <key>/step (the recorder
+    and the live view write the same)."""
+    return f"{transitions_key}/image", f"{transitions_key}/annotations", f"{transitions_key}/step"
+
+
 def image_topic(rig: str, source: str) -> str:
-    return f"{bus.transitions_key(rig, source)}/image"
+    return frame_topics(bus.transitions_key(rig, source))[0]
 
 
 def annotations_topic(rig: str, source: str) -> str:
-    return f"{bus.transitions_key(rig, source)}/annotations"
+    return frame_topics(bus.transitions_key(rig, source))[1]
 
 
 def step_topic(rig: str, source: str) -> str:
-    return f"{bus.transitions_key(rig, source)}/step"
+    return frame_topics(bus.transitions_key(rig, source))[2]
 
 
 def plot_topic(key: str) -> str:

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import base64
 import glob
+import hashlib
 import io
 import json
 import logging
@@ -45,6 +46,8 @@ import numpy as np
 from mcap.records import Channel, Chunk, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
+
+from facefind_common.recording import budget
 
 log = logging.getLogger(__name__)
 
@@ -147,7 +150,28 @@ STEP_SCHEMA_NAME = "facefind.LiveStep"
 STEP_SCHEMA: dict[str, Any] = {"title": STEP_SCHEMA_NAME, "type": "object",
                                "description": "one step of an actor or the bridge"}
 
+# Frame store (FrameStore, below): each distinct Transitions frame once per file, on FRAMES_TOPIC; the segment
+# itself as a TRANSITIONS_REF record that names its frames. Readers (Scan) give back the original bytes.
+FRAMES_TOPIC = "facefind/recorder/frames"
+FRAME_SCHEMA_NAME = "facefind.Frame"
+FRAME_ENCODING = "application/x-facefind-frame"
+TRANSITIONS_REF_SCHEMA_NAME = "facefind.TransitionsRef"
+TRANSITIONS_REF_ENCODING = "application/x-facefind-transitions-ref"
+ORIGINAL_CHANNEL = "facefind.original_channel"  # a ref channel's metadata: the id of the channel it stands for
+FRAME_SCHEMA: dict[str, Any] = {
+    "title": FRAME_SCHEMA_NAME, "type": "object",
+    "description": "One distinct Transitions frame of this file: a 4-byte little-endian id, then the frame's bytes",
+}
+TRANSITIONS_REF_SCHEMA: dict[str, Any] = {
+    "title": TRANSITIONS_REF_SCHEMA_NAME, "type": "object",
+    "description": "A Transitions message whose frames are in the file's frame store: msgpack [1, head, tail, "
+                   "frame_bytes, ids] where head + the frames named by ids (uint32 LE) + tail are the message's "
+                   "bytes as received; the channel's metadata facefind.original_channel names its msgpack channel",
+}
+
 _BUILTIN_JSON_SCHEMAS = {
+    FRAME_SCHEMA_NAME: _json_schema(FRAME_SCHEMA),
+    TRANSITIONS_REF_SCHEMA_NAME: _json_schema(TRANSITIONS_REF_SCHEMA),
     STEP_SCHEMA_NAME: _json_schema(STEP_SCHEMA),
     FOXGLOVE_COMPRESSED_IMAGE: _json_schema(FOXGLOVE_COMPRESSED_IMAGE_SCHEMA),
     WEIGHTS_HEADER_SCHEMA_NAME: _json_schema(WEIGHTS_HEADER_SCHEMA),
@@ -244,6 +268,109 @@ def stats_json(stats: Mapping[str, Any]) -> bytes:
 # ------------------------------------------------------------------------------------------------ writer
 
 
+# Frames a file's store names at once (writer and readers agree on it: a frame whose id is older than the newest
+# id minus this is stored again). 8192 frames of 84x84: 58 MB for a reader to hold; the default ptz capture has
+# 1196 poses a person.
+FRAME_STORE_FRAMES = 8192
+_FRAME_ID = np.dtype("<u4")
+
+
+def frames_span(payload: bytes) -> tuple[int, int, int] | None:
+    """(start, end, frame_bytes) of a Transitions message's frames data within `payload`: a uint8 array of
+    shape [n, h, w], the bytes of frame i at start + i * frame_bytes. None when the payload is not such a
+    message (then it is recorded as received). Never raises on bad bytes."""
+    try:
+        unpacker = msgpack.Unpacker(raw=False, max_buffer_size=len(payload) + 16)
+        unpacker.feed(payload)
+        for _ in range(unpacker.read_map_header()):
+            key = unpacker.unpack()
+            if key != "frames":
+                unpacker.skip()
+                continue
+            dtype = shape = span = None
+            for _ in range(unpacker.read_map_header()):
+                name = unpacker.unpack()
+                if name == "data":
+                    data = unpacker.unpack()
+                    end = unpacker.tell()
+                    span = (end - len(data), end) if isinstance(data, bytes) else None
+                elif name in ("dtype", "shape"):
+                    value = unpacker.unpack()
+                    dtype, shape = (value, shape) if name == "dtype" else (dtype, value)
+                else:
+                    unpacker.skip()
+            ok = (dtype == "uint8" and span is not None and isinstance(shape, list) and len(shape) == 3
+                  and all(type(d) is int and d > 0 for d in shape) and math.prod(shape) == span[1] - span[0])
+            return (span[0], span[1], shape[1] * shape[2]) if ok else None
+    except (ValueError, msgpack.UnpackException, UnicodeDecodeError, TypeError):
+        return None
+    return None
+
+
+class FrameStore:
+    """The writer's side of a file's frame store: which frames the file holds (by BLAKE2b digest) under which
+    id. `slim(payload)` -> (new frame records, the TransitionsRef record) or None (record as received)."""
+
+    def __init__(self, capacity: int):
+        self.capacity = capacity
+        self.ids: dict[bytes, int] = {}
+        self.next_id = 0
+        self.stored = 0  # frames written to the store
+        self.reused = 0  # frames a segment named instead of carrying them
+
+    def slim(self, payload: bytes) -> tuple[list[bytes], bytes] | None:
+        span = frames_span(payload)
+        if span is None:
+            return None
+        start, end, size = span
+        view = memoryview(payload)
+        new, ids = [], np.empty((end - start) // size, _FRAME_ID)
+        for i, at in enumerate(range(start, end, size)):
+            frame = view[at:at + size]
+            digest = hashlib.blake2b(frame, digest_size=16).digest()
+            known = self.ids.get(digest)
+            if known is None or known < self.next_id - self.capacity:
+                known = self.ids[digest] = self.next_id
+                self.next_id += 1
+                new.append(np.array([known], _FRAME_ID).tobytes() + bytes(frame))
+                self.stored += 1
+            else:
+                self.reused += 1
+            ids[i] = known
+        if len(self.ids) > 2 * self.capacity:  # forget what no reader holds any more
+            self.ids = {d: i for d, i in self.ids.items() if i >= self.next_id - self.capacity}
+        ref = msgpack.packb([1, bytes(view[:start]), bytes(view[end:]), size, ids.tobytes()], use_bin_type=True)
+        return new, ref
+
+
+class FrameBook:
+    """The readers' side: the frames of one file seen so far (the newest `capacity` ids)."""
+
+    def __init__(self, capacity: int = FRAME_STORE_FRAMES):
+        self.capacity = capacity
+        self.frames: dict[int, bytes] = {}
+
+    def add(self, record: bytes) -> None:
+        if len(record) < 4:
+            raise ValueError("frame record shorter than its id")
+        frame_id = int(np.frombuffer(record[:4], _FRAME_ID)[0])
+        self.frames[frame_id] = bytes(record[4:])
+        self.frames.pop(frame_id - self.capacity, None)
+
+    def expand(self, ref: bytes) -> bytes:
+        """The original message bytes of a TransitionsRef record; ValueError if a frame is not in the book."""
+        version, head, tail, size, ids = msgpack.unpackb(ref, raw=False)
+        if version != 1:
+            raise ValueError(f"TransitionsRef version {version}")
+        try:
+            frames = [self.frames[int(i)] for i in np.frombuffer(ids, _FRAME_ID)]
+        except KeyError as e:
+            raise ValueError(f"frame {e} is not in this file's store") from None
+        if any(len(f) != size for f in frames):
+            raise ValueError("a stored frame has the wrong size")
+        return b"".join([head, *frames, tail])
+
+
 @dataclass(frozen=True)
 class McapLogConfig:
     chunk_size: int = 4 << 20  # uncompressed bytes; a chunk also ends at every flush
@@ -258,6 +385,8 @@ class McapLogConfig:
     # open one), at each rotation and every `retention_check_s`. None: keep everything.
     max_total_bytes: int | None = None
     retention_check_s: float = 5.0
+    # Lossless: every distinct Transitions frame once per file (FrameStore). 0: record segments as received.
+    frame_store: int = FRAME_STORE_FRAMES
 
 
 class _Item(NamedTuple):
@@ -306,6 +435,8 @@ class McapLogWriter:
         self._written = 0  # messages handed to the MCAP writer, all files
         self._flushed = 0  # of those, how many are on disk (flushed to the OS)
         self._unknown = 0  # payloads recorded on a generic "bytes" channel
+        self._frames_stored = 0  # Transitions frames written to a file's frame store
+        self._frames_reused = 0  # ... and those a segment named instead of carrying again
         self._errors = 0
         self._writer_cpu_s = 0.0  # set when the thread ends; stats() reads the live clock before
         self._file: _OpenFile | None = None
@@ -389,12 +520,13 @@ class McapLogWriter:
     def _put(self, item: _Item) -> bool:
         cfg = self.config
         size = len(item.payload)
+        share = budget.SHARE[budget.priority(item.topic)]  # mirrors drop first, control last (budget.py)
         with self._cond:
             # The bound is on the backlog (queued + taken by the writer thread, not yet written): that is the
             # memory a stalled disk can pin.
             full = (
-                self._accepted - self._processed >= cfg.queue_max_messages
-                or self._backlog_bytes + size > cfg.queue_max_bytes
+                self._accepted - self._processed >= cfg.queue_max_messages * share
+                or self._backlog_bytes + size > cfg.queue_max_bytes * share
             )
             if self._closed or full:
                 self._drops[item.topic] += 1
@@ -441,6 +573,8 @@ class McapLogWriter:
             "dropped": sum(drops.values()),
             "drops_by_topic": drops,
             "unknown": self._unknown,
+            "frames_stored": self._frames_stored,
+            "frames_reused": self._frames_reused,
             "errors": self._errors,
             "backlog": self._accepted - self._processed,  # accepted, not yet written (bounded by the queue)
             "files": len(self._paths),
@@ -522,6 +656,9 @@ class McapLogWriter:
             msg_type, ts = peek_type_and_ts(item.payload)
             if msg_type in self._schemas:
                 channel = f.channel(item.topic, msg_type, self._schemas[msg_type], "msgpack")
+                if msg_type == "transitions" and f.store is not None \
+                        and self._write_slim(f, item, channel, item.log_ns if ts is None else ts):
+                    return
             else:
                 self._unknown += 1
                 channel = f.channel(item.topic, GENERIC_SCHEMA_NAME, GENERIC_SCHEMA, GENERIC_ENCODING)
@@ -534,6 +671,25 @@ class McapLogWriter:
             publish_ns = item.publish_ns if item.publish_ns is not None else item.log_ns
         f.add(channel, item.log_ns, item.payload, publish_ns)
         self._written += 1
+
+    def _write_slim(self, f: _OpenFile, item: _Item, original: int, publish_ns: int) -> bool:
+        """A Transitions message as its new frames (FRAMES_TOPIC) and a TransitionsRef record on a channel of
+        its topic that names `original`; False when the payload's frames cannot be found (recorded as is)."""
+        slim = f.store.slim(item.payload)
+        if slim is None:
+            return False
+        new, ref = slim
+        n = len(np.frombuffer(msgpack.unpackb(ref)[4], _FRAME_ID))
+        self._frames_stored += len(new)
+        self._frames_reused += n - len(new)
+        frames = f.channel(FRAMES_TOPIC, FRAME_SCHEMA_NAME, _BUILTIN_JSON_SCHEMAS[FRAME_SCHEMA_NAME], FRAME_ENCODING)
+        for record in new:  # before the record that names them: a reader of a cut file has them first
+            f.add(frames, item.log_ns, record, item.log_ns)
+        channel = f.channel(item.topic, TRANSITIONS_REF_SCHEMA_NAME, _BUILTIN_JSON_SCHEMAS[TRANSITIONS_REF_SCHEMA_NAME],
+                            TRANSITIONS_REF_ENCODING, metadata={ORIGINAL_CHANNEL: str(original)})
+        f.add(channel, item.log_ns, ref, publish_ns, sequence_of=original)
+        self._written += 1
+        return True
 
     def _current_file(self) -> _OpenFile:
         cfg = self.config
@@ -550,7 +706,7 @@ class McapLogWriter:
                 path = self._prefix.with_name(f"{self._prefix.name}-{self._next_index:04d}.mcap")
                 self._next_index += 1
                 try:
-                    f = _OpenFile(path, cfg.chunk_size, self._drops_at_last_finish)
+                    f = _OpenFile(path, cfg.chunk_size, self._drops_at_last_finish, cfg.frame_store)
                     break
                 except FileExistsError:  # someone else's file under our prefix: never overwrite, take the next
                     continue
@@ -640,8 +796,9 @@ def _schema_data(schema: Mapping[str, Any] | str | bytes) -> bytes:
 class _OpenFile:
     """One MCAP file being written: its stream, mcap Writer, and schema/channel ids."""
 
-    def __init__(self, path: Path, chunk_size: int, drops_before: dict[str, int]) -> None:
+    def __init__(self, path: Path, chunk_size: int, drops_before: dict[str, int], frame_store: int = 0) -> None:
         self.path = path
+        self.store = FrameStore(frame_store) if frame_store > 0 else None  # one per file: each file reads alone
         self.stream = open(path, "xb")  # noqa: SIM115 - closed by McapLogWriter._finish_file; never overwrites
         self.writer = Writer(self.stream, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self.writer.start(profile="", library=LIBRARY)
@@ -654,7 +811,7 @@ class _OpenFile:
         self.dirty = False
 
     def channel(self, topic: str, schema_name: str, schema_data: bytes, encoding: str,
-                schema_encoding: str = "jsonschema") -> int:
+                schema_encoding: str = "jsonschema", metadata: dict[str, str] | None = None) -> int:
         key = (topic, schema_name, encoding)
         channel_id = self.channel_ids.get(key)
         if channel_id is None:
@@ -662,13 +819,15 @@ class _OpenFile:
             if schema_id is None:
                 schema_id = self.writer.register_schema(schema_name, schema_encoding, schema_data)
                 self.schema_ids[(schema_name, schema_encoding)] = schema_id
-            channel_id = self.writer.register_channel(topic, encoding, schema_id)
+            channel_id = self.writer.register_channel(topic, encoding, schema_id, metadata or {})
             self.channel_ids[key] = channel_id
         return channel_id
 
-    def add(self, channel_id: int, log_ns: int, data: bytes, publish_ns: int) -> None:
-        sequence = self.sequences[channel_id]
-        self.sequences[channel_id] = (sequence + 1) & 0xFFFFFFFF
+    def add(self, channel_id: int, log_ns: int, data: bytes, publish_ns: int, sequence_of: int | None = None) -> None:
+        """`sequence_of`: the channel whose sequence numbers the message takes (a TransitionsRef: its original's)."""
+        counter = channel_id if sequence_of is None else sequence_of
+        sequence = self.sequences[counter]
+        self.sequences[counter] = (sequence + 1) & 0xFFFFFFFF
         self.writer.add_message(channel_id, log_time=log_ns, data=data, publish_time=publish_ns, sequence=sequence)
         self.dirty = True
 
@@ -707,10 +866,20 @@ class Scan:
     Iterating yields (schema, channel, message) of every recoverable message in file order; afterwards
     `finished` tells whether the footer was reached, `error` why reading stopped early (None if it did not).
     A chunk is all or nothing: its CRC is checked before any of its messages is yielded.
+
+    `expand` (default): the messages as received. A TransitionsRef record comes out as the Transitions message
+    it stands for, on its original msgpack channel, byte for byte (its frames from the file's store, whose own
+    records on FRAMES_TOPIC are read, counted in `frames` and not yielded); a ref that names a frame the file
+    lacks is skipped and counted (`bad_refs`). `expand=False`: the records as they are in the file (recover()
+    copies them so; another MCAP reader sees them so).
     """
 
-    def __init__(self, path: str | os.PathLike[str]) -> None:
+    def __init__(self, path: str | os.PathLike[str], expand: bool = True) -> None:
         self.path = Path(path)
+        self.expand = expand
+        self.book = FrameBook()
+        self.frames = 0  # frame store records read
+        self.bad_refs = 0
         self.finished = False
         self.error: str | None = None
         self.chunks = 0
@@ -757,7 +926,29 @@ class Scan:
                         if channel is None:
                             self.error = f"message on unknown channel {r.channel_id}"
                             return
-                        yield self.schemas.get(channel.schema_id), channel, r
+                        schema = self.schemas.get(channel.schema_id)
+                        if self.expand and schema is not None and schema.name in (FRAME_SCHEMA_NAME,
+                                                                                  TRANSITIONS_REF_SCHEMA_NAME):
+                            expanded = self._expand(schema, channel, r)
+                            if expanded is None:
+                                continue
+                            schema, channel, r = expanded
+                        yield schema, channel, r
+
+    def _expand(self, schema: Schema, channel: Channel, m: Message) -> tuple[Schema | None, Channel, Message] | None:
+        try:
+            if schema.name == FRAME_SCHEMA_NAME:
+                self.book.add(m.data)
+                self.frames += 1
+                return None
+            original = self.channels[int(channel.metadata[ORIGINAL_CHANNEL])]
+            data = self.book.expand(m.data)
+        except (KeyError, ValueError, TypeError, msgpack.UnpackException):
+            self.bad_refs += 1 if schema.name == TRANSITIONS_REF_SCHEMA_NAME else 0
+            return None
+        return (self.schemas.get(original.schema_id), original,
+                Message(channel_id=original.id, sequence=m.sequence, log_time=m.log_time,
+                        publish_time=m.publish_time, data=data))
 
 
 def iter_messages(
@@ -828,6 +1019,8 @@ def summarize(path: str | os.PathLike[str]) -> dict[str, Any]:
         "end_ns": end,
         "duration_s": (end - start) / 1e9 if start is not None else 0.0,
         "drops": _drops_of(scan.metadata, last_drops_record),
+        "stored_frames": scan.frames,  # the frame store's records (not in `counts`: those are as received)
+        "bad_refs": scan.bad_refs,
     }
 
 
@@ -850,24 +1043,34 @@ def recover(src: str | os.PathLike[str], dst: str | os.PathLike[str]) -> int:
     """Write a clean, finished copy of the recoverable part of `src` to `dst`; returns its message count."""
     if Path(src).resolve() == Path(dst).resolve():
         raise ValueError("recover() needs a destination other than the source")
-    scan = Scan(src)
+    scan = Scan(src, expand=False)  # the records as they are: a frame store stays one
     n = 0
     with open(dst, "wb") as out:
         writer = Writer(out, compression=CompressionType.ZSTD)
         writer.start(profile="", library=LIBRARY)
         schema_ids: dict[int, int] = {}
         channel_ids: dict[int, int] = {}
-        for schema, channel, m in scan:
-            if channel.id not in channel_ids:
-                schema_id = 0
-                if schema is not None:
-                    if schema.id not in schema_ids:
-                        schema_ids[schema.id] = writer.register_schema(schema.name, schema.encoding, schema.data)
-                    schema_id = schema_ids[schema.id]
-                channel_ids[channel.id] = writer.register_channel(
-                    channel.topic, channel.message_encoding, schema_id, dict(channel.metadata)
-                )
-            writer.add_message(channel_ids[channel.id], m.log_time, m.data, m.publish_time, m.sequence)
+
+        def register(channel: Channel) -> int:
+            if channel.id in channel_ids:
+                return channel_ids[channel.id]
+            schema_id = 0
+            schema = scan.schemas.get(channel.schema_id)
+            if schema is not None:
+                if schema.id not in schema_ids:
+                    schema_ids[schema.id] = writer.register_schema(schema.name, schema.encoding, schema.data)
+                schema_id = schema_ids[schema.id]
+            metadata = dict(channel.metadata)
+            if ORIGINAL_CHANNEL in metadata:  # a TransitionsRef channel names its original by id: renumbered
+                original = scan.channels.get(int(metadata[ORIGINAL_CHANNEL]))
+                if original is not None:
+                    metadata[ORIGINAL_CHANNEL] = str(register(original))
+            channel_ids[channel.id] = writer.register_channel(channel.topic, channel.message_encoding, schema_id,
+                                                              metadata)
+            return channel_ids[channel.id]
+
+        for _schema, channel, m in scan:
+            writer.add_message(register(channel), m.log_time, m.data, m.publish_time, m.sequence)
             n += 1
         for md in scan.metadata:
             writer.add_metadata(md.name, dict(md.metadata))

@@ -40,8 +40,9 @@ import numpy as np
 
 from facefind_common.core.mdp import REWARD_SUCCESS, short_action_label
 from facefind_common.recording import mcaplog
+from facefind_common.recording.episodes import EpisodeFrames, fig8, join_segments
 from facefind_common.recording.mcaplog import recording_files
-from facefind_common.transport import wire
+from facefind_common.transport import keys, wire
 
 # The paper's section 4.1 values (Fig 6): what a run is held against.
 PAPER_SUCCESS = 0.9
@@ -184,12 +185,12 @@ def _take_drops(out: FileRead, data: bytes) -> None:
 
 def _take(out: FileRead, topic: str, encoding: str, t: int, data: bytes, only_rig: str | None = None) -> bool:
     """Files the message if the report uses it; False for other keys, other rigs and mirrors."""
-    parts = topic.split("/")
-    if (not 3 <= len(parts) <= 4 or parts[0] != "facefind" or parts[1] not in wire.RIGS or encoding != "msgpack"
-            or (only_rig is not None and parts[1] != only_rig)):
+    parsed = keys.split_key(topic)
+    if (parsed is None or "/" in parsed[2] or encoding != "msgpack"
+            or (only_rig is not None and parsed[0] != only_rig)):
         return False  # Foxglove mirrors (.../plot, .../image), other systems' keys, other rigs
-    rig, kind, name = parts[1], parts[2], (parts[3] if len(parts) > 3 else "")
-    if kind not in ("stats", "eval", "episodes", "transitions"):
+    rig, kind, name = parsed
+    if kind not in (keys.STATS, keys.EVAL, keys.EPISODES, keys.TRANSITIONS):
         return True  # weights and control: megabytes each, or nothing the report draws
     try:
         msg = wire.decode(bytes(data))
@@ -207,7 +208,7 @@ def _take(out: FileRead, topic: str, encoding: str, t: int, data: bytes, only_ri
         elif "env_steps_per_s" in msg.values:
             out.actors.setdefault(component, []).append((t, _numbers(msg.values, ACTOR_KEYS)))
     elif isinstance(msg, wire.EvalResult):
-        out.evals.append((t, "/".join(parts[2:]), msg))
+        out.evals.append((t, f"{kind}/{name}" if name else kind, msg))
     elif isinstance(msg, wire.EpisodeStats):
         out.episodes.append(Episode(t, msg.actor, msg.episode, msg.steps, msg.episode_return, msg.success,
                                     msg.weights_version))
@@ -351,6 +352,8 @@ class ShownEpisode:
     faces: np.ndarray | None  # (T+1, 4) normalised x, y, w, h; NaN rows where no face
     success: bool
     weights_version: int
+    terminated: bool = False
+    truncated: bool = False
 
 
 def complete_episodes(data: RunData) -> list[ShownEpisode]:
@@ -375,19 +378,14 @@ def complete_episodes(data: RunData) -> list[ShownEpisode]:
     stats = {(e.actor, e.episode): e for e in data.episodes}
     out = []
     for (actor, episode), parts in done:
-        segs = [s for _, s in parts]
-        rewards = np.concatenate([s.rewards for s in segs])
+        ep = join_segments([s for _, s in parts])
         known = stats.get((actor, episode))
-        success = known.success if known is not None else bool(segs[-1].terminated[-1] and
-                                                                 rewards[-1] >= REWARD_SUCCESS - 1e-6)
-        faces = [getattr(s, "faces", None) for s in segs]
-        out.append(ShownEpisode(
-            actor, episode, parts[-1][0],
-            frames=np.concatenate([segs[0].frames[:1]] + [s.frames[1:] for s in segs]),
-            actions=np.concatenate([s.actions for s in segs]), rewards=rewards,
-            faces=None if any(f is None for f in faces) else np.concatenate(
-                [np.asarray(faces[0])[:1]] + [np.asarray(f)[1:] for f in faces]).astype(np.float32),
-            success=success, weights_version=int(segs[-1].weights_version[-1])))
+        success = known.success if known is not None else bool(ep.terminated and
+                                                                 ep.rewards[-1] >= REWARD_SUCCESS - 1e-6)
+        out.append(ShownEpisode(actor, episode, parts[-1][0], frames=ep.frames, actions=ep.actions,
+                                rewards=ep.rewards, faces=ep.faces, success=success,
+                                weights_version=ep.weights_version, terminated=ep.terminated,
+                                truncated=ep.truncated))
     return out
 
 
@@ -556,42 +554,16 @@ def plot_probe_q(data: RunData, path: Path, cfg: ReportConfig) -> bool:
 
 
 def plot_episodes(data: RunData, episodes: list[ShownEpisode], path: Path, cfg: ReportConfig) -> bool:
-    """Fig 8: each row one episode, the action taken under each frame, the face box where detected.
-    A row is one image of its frames side by side (one axes per row: 4 axes draw far faster than 48)."""
+    """Fig 8: each row one episode, drawn as `facefind inspect --episode` draws it (recording.episodes.fig8:
+    the action and reward under each frame, the face box, the centre and the tau circle)."""
     if not episodes:
         return False
-    from matplotlib.patches import Rectangle
-
-    size, gap = 84, 10
-    pitch = size + gap
-    cols = min(cfg.max_frames, max(len(e.frames) for e in episodes))
-    fig = _figure(1.2 * cols + 1.0, 1.65 * len(episodes) + 0.45)
-    axes = np.atleast_1d(fig.subplots(len(episodes), 1))
-    for ax, ep in zip(axes, episodes, strict=True):
-        n = len(ep.frames)
-        shown = list(range(n)) if n <= cols else list(range(cols - 1)) + [n - 1]
-        strip = np.full((size, cols * pitch - gap), 255, np.uint8)
-        for c, t in enumerate(shown):
-            strip[:, c * pitch:c * pitch + size] = ep.frames[t]
-        ax.imshow(strip, cmap="gray", vmin=0, vmax=255, interpolation="nearest")
-        ax.set_axis_off()
-        for c, t in enumerate(shown):
-            x0 = c * pitch
-            skipped = t == n - 1 and n > cols
-            ax.text(x0 + size / 2, -4, f"{'... ' if skipped else ''}t={t}", ha="center", va="bottom", fontsize=7)
-            if t < len(ep.actions):
-                label, color = short_action_label(data.rig, int(ep.actions[t])), "black"
-            else:
-                label, color = ("face found", "tab:green") if ep.success else ("end", "black")
-            ax.text(x0 + size / 2, size + 4, label, ha="center", va="top", fontsize=6.5, color=color)
-            if ep.faces is not None and np.isfinite(ep.faces[t]).all():
-                x, y, w, h = (float(v) * size for v in ep.faces[t])
-                ax.add_patch(Rectangle((x0 + x - 0.5, y - 0.5), w, h, fill=False, edgecolor="lime", linewidth=1.2))
-        ax.text(-8, size / 2, f"{ep.actor}\nep {ep.episode}\n{len(ep.actions)} steps", ha="right", va="center",
-                fontsize=7)
-    fig.suptitle("Fig 8: example episodes (one per row; the action taken under each frame; green box: face)",
-                 fontsize=10)
-    _save(fig, path, cfg.dpi)
+    rig = data.rig or "arm"
+    shown = [EpisodeFrames(rig, e.actor, e.episode, e.frames, e.actions, e.rewards, e.terminated, e.truncated,
+                           e.faces, True, e.weights_version) for e in episodes]
+    tmp = path.with_name(f".{path.name}.tmp")
+    fig8(shown, max_frames=cfg.max_frames, title="Fig 8: example episodes, one per row").save(tmp, format="png")
+    os.replace(tmp, path)  # as _save: a watcher never sees half a PNG
     return True
 
 

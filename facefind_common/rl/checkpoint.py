@@ -1,4 +1,4 @@
-"""Checkpoints and weights messages as safetensors: tensors plus JSON metadata, nothing pickled.
+"""Checkpoints and weights files as safetensors: tensors plus JSON metadata, nothing pickled.
 
 A checkpoint is one file, <dir>/checkpoint.safetensors, written atomically (temp file + rename):
   tensors   online/<param>, target/<param>, optim/<i>/<key> (Adam's per-parameter state), rng/torch
@@ -21,7 +21,6 @@ import json
 import math
 import os
 import random
-import struct
 import threading
 from pathlib import Path
 
@@ -33,12 +32,20 @@ import torch
 from facefind_common.rl.network import fingerprint
 
 FORMAT = "facefind-dqn-checkpoint/1"
-WEIGHTS_FORMAT = "facefind-weights/1"
 FILENAME = "checkpoint.safetensors"
 
 
 class CheckpointError(ValueError):
-    """A checkpoint or weights message that cannot be used; the message says why."""
+    """A checkpoint or weights file that cannot be used; the message says why."""
+
+
+class NonFiniteCheckpoint(CheckpointError):
+    """A checkpoint or network holding NaN or infinite values; refused, the previous one is kept."""
+
+
+def nonfinite(tensors: dict[str, torch.Tensor]) -> list[str]:
+    """Names of the floating tensors that hold a NaN or an infinity."""
+    return [k for k, t in tensors.items() if t.is_floating_point() and not bool(torch.isfinite(t).all())]
 
 
 def checkpoint_path(directory: str | Path) -> Path:
@@ -96,7 +103,13 @@ def snapshot(learner, config: dict, counters: dict, rng: np.random.Generator) ->
 
 def write(directory: str | Path, tensors: dict[str, torch.Tensor], meta: dict) -> Path:
     """Atomically write a `snapshot` to <directory>/checkpoint.safetensors: a temp file, fsync, rename. A
-    process killed at any moment leaves the previous checkpoint whole (and perhaps a stray .tmp)."""
+    process killed at any moment leaves the previous checkpoint whole (and perhaps a stray .tmp). Tensors
+    that are not all finite are refused (NonFiniteCheckpoint) before anything is written: a diverged network
+    never replaces the previous checkpoint, so a restart resumes from weights that work."""
+    bad = nonfinite(tensors)
+    if bad:
+        raise NonFiniteCheckpoint(f"not writing a checkpoint with non-finite values in {', '.join(bad[:3])}"
+                                  f"{' ...' if len(bad) > 3 else ''}: the previous one stays")
     path = checkpoint_path(directory)
     path.parent.mkdir(parents=True, exist_ok=True)
     meta = {**meta, "tensor_sha256": _digest(tensors)}
@@ -138,7 +151,7 @@ class BackgroundWriter:
         try:
             write(self.directory, tensors, meta)
             self.written += 1
-        except OSError as e:  # a full disk must not end training; the next checkpoint tries again
+        except (OSError, NonFiniteCheckpoint) as e:  # a full disk must not end training; the next one tries again
             self.error = e
 
     def wait(self, timeout: float | None = None) -> None:
@@ -296,44 +309,3 @@ def _digest(tensors: dict[str, torch.Tensor]) -> str:
         h.update(f"{key}|{t.dtype}|{tuple(t.shape)}|".encode())
         h.update(t.reshape(-1).view(torch.uint8).numpy())  # the buffer itself: no copy
     return h.hexdigest()
-
-
-# ---- weights messages (learner -> actors) -------------------------------------------------------------
-
-def encode_weights(net: torch.nn.Module, version: int) -> bytes:
-    """The network's weights as safetensors bytes, tagged with its fingerprint and the weights version."""
-    tensors = {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}
-    meta = {"format": WEIGHTS_FORMAT, "fingerprint": fingerprint(net), "version": str(int(version))}
-    return safetensors.torch.save(tensors, metadata=meta)
-
-
-def decode_weights(data: bytes, net: torch.nn.Module) -> int:
-    """Load a weights message into `net`; returns its version. CheckpointError if malformed or foreign."""
-    meta = _header_metadata(data)
-    if meta.get("format") != WEIGHTS_FORMAT:
-        raise CheckpointError(f"weights message format {meta.get('format')!r}, expected {WEIGHTS_FORMAT!r}")
-    if meta.get("fingerprint") != fingerprint(net):
-        raise CheckpointError(f"weights fingerprint {meta.get('fingerprint')} differs from the network's "
-                              f"{fingerprint(net)}")
-    try:
-        tensors = safetensors.torch.load(data)
-        version = int(meta["version"])
-    except (safetensors.SafetensorError, KeyError, ValueError) as e:
-        raise CheckpointError(f"weights message is not readable: {e}") from e
-    net.load_state_dict(tensors, strict=True)
-    return version
-
-
-def _header_metadata(data: bytes) -> dict:
-    # safetensors layout: u64 little-endian header length, then that many bytes of JSON.
-    if len(data) < 8:
-        raise CheckpointError(f"weights message of {len(data)} bytes is too short")
-    (n,) = struct.unpack("<Q", data[:8])
-    if n > len(data) - 8:
-        raise CheckpointError(f"weights message header says {n} bytes, message has {len(data) - 8}")
-    try:
-        header = json.loads(data[8:8 + n])
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise CheckpointError(f"weights message header is not JSON: {e}") from e
-    meta = header.get("__metadata__") if isinstance(header, dict) else None
-    return meta if isinstance(meta, dict) else {}

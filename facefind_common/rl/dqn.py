@@ -36,11 +36,11 @@ class DQNConfig:
     # run's mean Q rose to 1.9 (above the best return, 1.0) and greedy success fell to 0 by 7.5k updates.
     gamma: float = 0.9
     # [ours, on] van Hasselt 2016: the online net picks a', the target net rates it. The paper's plain DQN
-    # target is double_dqn=false. On since issue 15, with the target period 250 and bf16=auto below: together
+    # target is double_dqn=false. On, with the target period 250 and bf16=auto below: together
     # they reach success 0.9 in half the updates or fewer and hold it better over whole runs on arm
     # (docs/performance.md); the shipped weights were trained with it.
     double_dqn: bool = True
-    # [ours, off at 1] paper: one-step (s, a, r, s'); Ape-X/Rainbow use 3. With the defaults (issue 15) 3 made
+    # [ours, off at 1] paper: one-step (s, a, r, s'); Ape-X/Rainbow use 3. With the other defaults 3 made
     # ptz reach success 0.9 sooner and arm later (docs/performance.md), so it stays 1.
     n_step: int = 1
     # --- optimiser ---
@@ -59,10 +59,10 @@ class DQNConfig:
     total_env_steps: int = 40_000  # [ours] the paper gives no run length; paper level came at 2.5k updates
     learning_starts: int = 2_000  # [ours] replay transitions before the first update (~200 random episodes)
     update_every: int = 1  # [ours] env steps per update: replay steps are nearly free, updates are the cost
-    # [paper: a target net] [ours: period] in updates. 250, not 500 (the default before issue 15): each copy
+    # [paper: a target net] [ours: period] in updates. 250, not 500 (the paper's DQN here): each copy
     # carries values one step further back from the face, and the 3-4-step paths want ~4 copies. Alone it
     # halved the updates to success 0.9 but held success worse later on arm; with double DQN it holds it.
-    # 125 (session 7) passed 0.9 at update 1000 on 9 ptz seeds of 10 (250: 14 of 40) but held arm a little
+    # 125 passed 0.9 at update 1000 on 9 ptz seeds of 10 (250: 14 of 40) but held arm a little
     # lower over whole runs: a candidate, not yet the default (docs/performance.md).
     target_update_period: int = 250
     eps_start: float = 1.0  # [ours] Mnih 2015
@@ -161,6 +161,7 @@ class DQNLearner:
         self.target = copy.deepcopy(self.online).requires_grad_(False)
         self.optimizer = _adam(self.online.parameters(), cfg)
         self.updates = 0
+        self.skipped: dict[str, int] = {}  # updates not applied, by reason (nonfinite_loss, nonfinite_grad)
         # Compiled: the forward passes and the loss (and, through AOTAutograd, their backward). The modules
         # themselves stay plain, so state_dict keys, fingerprints and checkpoints do not change with the flag.
         self._forward_loss = torch.compile(self._forward_loss_eager) if cfg.compile else self._forward_loss_eager
@@ -174,7 +175,8 @@ class DQNLearner:
 
         Returns floats "loss", "mean_q" (batch mean of max_a Q(s, a), the curve of Mnih 2015 and the
         paper's Fig. 5), "grad_norm" (before clipping; nan without clipping) and "td_abs" (B,) numpy, the
-        |TD errors| to use as priorities.
+        |TD errors| to use as priorities. A non-finite loss or gradient applies nothing (weights, optimiser
+        and `updates` stay as they were): the result then has "skipped" (the reason, counted in `skipped`).
         """
         def t(a: np.ndarray, dtype: torch.dtype) -> torch.Tensor:  # zero-copy when dtype and device match
             return torch.from_numpy(np.ascontiguousarray(a)).to(self.device, dtype)
@@ -195,13 +197,27 @@ class DQNLearner:
         grad_norm = float("nan")
         if self.cfg.max_grad_norm is not None:
             grad_norm = float(torch.nn.utils.clip_grad_norm_(self.online.parameters(), self.cfg.max_grad_norm))
+        loss_value = float(loss.detach())
+        # A non-finite loss or gradient would make every weight NaN at once: skip the step, keep the weights.
+        skip = ("nonfinite_loss" if not math.isfinite(loss_value) else
+                "nonfinite_grad" if not math.isfinite(grad_norm if self.cfg.max_grad_norm is not None
+                                                      else self._grad_norm()) else None)
+        if skip is not None:
+            self.optimizer.zero_grad(set_to_none=True)
+            self.skipped[skip] = self.skipped.get(skip, 0) + 1
+            return {"skipped": skip, "loss": loss_value, "mean_q": float("nan"), "grad_norm": grad_norm,
+                    "td_abs": np.full(len(td), np.nan, np.float32)}
         self.optimizer.step()
         self.updates += 1
         if self.updates % self.cfg.target_update_period == 0:
             self.sync_target()
-        return {"loss": float(loss.detach()), "mean_q": float(q_all.detach().max(dim=1).values.mean()),
+        return {"loss": loss_value, "mean_q": float(q_all.detach().max(dim=1).values.mean()),
                 "grad_norm": grad_norm,
                 "td_abs": td.detach().abs().cpu().numpy()}
+
+    def _grad_norm(self) -> float:
+        grads = [p.grad for p in self.online.parameters() if p.grad is not None]
+        return float(torch.nn.utils.get_total_norm(grads)) if grads else 0.0
 
     def _forward_loss_eager(self, obs, actions, rewards, next_obs, discount, is_weights):
         """(loss, Q(s, .), TD errors), all fp32: under bf16 only the network passes run in bfloat16."""
@@ -407,13 +423,15 @@ def train(env, cfg: DQNConfig, *, eval_fn: EvalFn | None = None, on_progress: Pr
 
         if len(replay) >= cfg.learning_starts and counters["env_steps"] % cfg.update_every == 0:
             batch = replay.sample(cfg.batch_size, rng, beta=priority_beta(counters["env_steps"], cfg))
-            last = learner.update(batch)
-            if cfg.prioritized:
-                replay.update_priorities(batch.indices, last["td_abs"], batch.stamps)
-            if learner.updates % cfg.eval_every_updates == 0:
-                run_eval()
-            if learner.updates % cfg.checkpoint_every_updates == 0:
-                save()
+            out = learner.update(batch)
+            if "skipped" not in out:  # a skipped update leaves `updates` as it was: no second eval at it
+                last = out
+                if cfg.prioritized:
+                    replay.update_priorities(batch.indices, last["td_abs"], batch.stamps)
+                if learner.updates % cfg.eval_every_updates == 0:
+                    run_eval()
+                if learner.updates % cfg.checkpoint_every_updates == 0:
+                    save()
         if on_progress is not None and counters["env_steps"] % cfg.progress_every_steps == 0:
             on_progress(stats())
 

@@ -14,10 +14,14 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from facefind_common.core import oracle
+from facefind_common.transport import wire
 
 
 @dataclass
-class EvalResult:
+class EvalRound:
+    """One round of the protocol with its per-episode detail; `message()` is what goes on the bus (the one
+    EvalResult: `facefind train` records and the distributed evaluator publishes the same)."""
+
     iteration: int
     episodes: int
     avg_steps: float
@@ -36,9 +40,16 @@ class EvalResult:
             d.pop(k)
         return d
 
+    def message(self, q_values: np.ndarray | None = None, **labels) -> wire.EvalResult:
+        """The wire.EvalResult of this round; `labels`: evaluator, persons, held_out, variants."""
+        return wire.EvalResult(iteration=self.iteration, avg_steps=self.avg_steps, avg_reward=self.avg_reward,
+                               success_rate=self.success_rate, n_episodes=self.episodes,
+                               optimality_gap=self.gap if self.gap is not None else float("nan"),
+                               q_values=None if q_values is None else np.asarray(q_values, np.float32), **labels)
+
 
 def evaluate(env, act: Callable[[np.ndarray], np.ndarray], *, episodes: int = 100, iteration: int = 0,
-             seed: int = 0, starts: np.ndarray | None = None) -> EvalResult:
+             seed: int = 0, starts: np.ndarray | None = None) -> EvalRound:
     """Greedy episodes. `act` maps a batch of observations (B, ...) to actions (B,).
 
     Starts come from the env's held-out set ('eval' split) when it has one, else from reset(split='eval').
@@ -81,7 +92,7 @@ def evaluate(env, act: Callable[[np.ndarray], np.ndarray], *, episodes: int = 10
     oracle_steps = np.array([base.oracle_steps(s) for s in chosen])
     known = bool(np.all(oracle_steps > 0))
     mean_oracle = float(oracle_steps.mean()) if known else None
-    return EvalResult(iteration, n, float(steps.mean()), float(returns.mean()), float(success.mean()),
+    return EvalRound(iteration, n, float(steps.mean()), float(returns.mean()), float(success.mean()),
                       mean_oracle, oracle.optimality_gap(steps, oracle_steps) if known else None,
                       starts=chosen, steps=steps.tolist(), successes=success.tolist())
 

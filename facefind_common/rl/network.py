@@ -6,12 +6,11 @@ but the last. The optional dueling head (Wang et al. 2016) is ours, off by defau
 
 from __future__ import annotations
 
-import hashlib
-
 import torch
 from torch import nn
 
 from facefind_common.core.mdp import N_ACTIONS, STATE_SIZE
+from facefind_common.transport.wire import arch_fingerprint
 
 CONV_OUT = 64 * 7 * 7  # 84 -> 20 (8x8 s4) -> 9 (4x4 s2) -> 7 (3x3 s1)
 HIDDEN = 256
@@ -173,6 +172,6 @@ def frames_nchw(obs: torch.Tensor) -> torch.Tensor:
 
 
 def fingerprint(module: nn.Module) -> str:
-    """Architecture hash (parameter and buffer names and shapes, not values), for weights and checkpoints."""
-    spec = ";".join(f"{name}:{tuple(t.shape)}" for name, t in module.state_dict().items())
-    return hashlib.sha256(spec.encode()).hexdigest()[:16]
+    """Architecture hash (parameter and buffer names and shapes, not values), for weights and checkpoints:
+    wire.arch_fingerprint, the one fingerprint, so Weights.arch equals what a checkpoint stores."""
+    return arch_fingerprint(module.state_dict())

@@ -74,11 +74,7 @@ def make_eval_fn(eval_env, episodes: int = 100, seed: int = 1234, log=None, reco
         if log is not None:
             log({"kind": "eval", **out, "time": time.time()})
         if record is not None:
-            record(wire.EvalResult(iteration=res.iteration, avg_steps=res.avg_steps, avg_reward=res.avg_reward,
-                                   success_rate=res.success_rate, n_episodes=res.episodes,
-                                   optimality_gap=res.gap if res.gap is not None else float("nan"),
-                                   q_values=q.astype("float32"), evaluator="train", persons=persons,
-                                   held_out=held_out, variants=variants))
+            record(res.message(q, evaluator="train", persons=persons, held_out=held_out, variants=variants))
             # the longest searches (by the oracle) among this round's starts: from foot to head, as in Fig 8
             longest = sorted(set(res.starts), key=lambda st: (-eval_env.unwrapped.oracle_steps(st), st))
             for i, start in enumerate(longest[:EXAMPLE_EPISODES]):
@@ -199,7 +195,9 @@ def run(args) -> int:
         eval_persons = parse_persons(args.eval_persons) if args.eval_persons else None
         env_desc = {"kind": args.env, "rig": args.rig, "persons": list(persons),
                     "eval_persons": list(eval_persons) if eval_persons else None,
-                    "dataset": str(args.dataset) if args.dataset else None,
+                    # several --dataset: their scenes side by side (dataset.load_all)
+                    "dataset": ([str(d) for d in args.dataset] if len(args.dataset) > 1 else str(args.dataset[0]))
+                    if args.dataset else None,
                     # the paper's PTZ protocol (4.2): train on some capture variants, test on another
                     "variants": _variants(getattr(args, "variants", None)),
                     "eval_variants": _variants(getattr(args, "eval_variant", None)),
@@ -298,8 +296,3 @@ def run(args) -> int:
         print(f"best eval @ {best['updates']} updates: success {best['success_rate']:.3f}, avg steps "
               f"{best['avg_steps']:.2f}; its weights: {run_dir / 'checkpoint' / 'best'} (--weights)")
     return 0
-
-
-def summarize_metrics(path: Path) -> list[dict]:
-    return [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
-

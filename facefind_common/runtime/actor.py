@@ -33,6 +33,7 @@ from facefind_common.rl.dqn import DQNConfig, apex_epsilon, linear_epsilon
 from facefind_common.rl.network import QNetwork
 from facefind_common.rl.replay_memory import SegmentBuilder
 from facefind_common.transport import bus, wire
+from facefind_common.transport.credit import IngestCredit
 from facefind_common.utils import cliargs
 from facefind_common.utils.progress import DEFAULT_EVERY_S, ProgressLine, add_progress_flag
 
@@ -92,6 +93,10 @@ class Policy:
     learner's head (plain or dueling); weights of any other architecture are refused and counted."""
 
     HEADS = _heads()
+    # A checkpoint file keeps no tensor order and the fingerprint is over the network's own order, so a file's
+    # tensors are matched to a head by their names and shapes.
+    LAYOUTS = {frozenset((k, tuple(t.shape)) for k, t in QNetwork(dueling=d).state_dict().items()): arch
+               for arch, d in HEADS.items()}
 
     def __init__(self, device: str = "cpu"):
         self.device = torch.device(device)
@@ -119,7 +124,8 @@ class Policy:
         from facefind_common.rl.pretrained import resolve_weights
 
         tensors, updates = online_weights(resolve_weights(path))  # a file, a run folder or pretrained:ptz
-        weights = wire.Weights.from_state_dict(tensors, version=updates, run="file")
+        arch = self.LAYOUTS.get(frozenset((k, tuple(t.shape)) for k, t in tensors.items()))  # None: refused below
+        weights = wire.Weights.from_state_dict(tensors, version=updates, run="file", arch=arch)
         if not self.load(weights):
             raise CheckpointError(f"{path}: not a facefind Q-network (architecture {weights.arch})")
 
@@ -167,9 +173,8 @@ class Actor:
         # The learner's ingest credit (module doc of services.learner): stay within our share of it.
         self.learner_stats = bus.Inbox(session, bus.stats_key(cfg.rig, "learner"), capacity=8, expect=wire.Stats,
                                        counter=self.counter)
-        self.credit: float | None = None
+        self.credit = IngestCredit(split=True)  # our share of it
         self.initial_allowance = DQNConfig().learning_starts // max(cfg.n_actors, 1)
-        self.steps_since_credit = 0
         self.throttled_s = 0.0
         self.stop = threading.Event()
         self.buffer: deque[bytes] = deque(maxlen=cfg.buffer_segments)
@@ -189,14 +194,23 @@ class Actor:
         self._progress_at = (time.monotonic(), 0)  # (time, env_steps) of the last progress line
         self._fetch: threading.Thread | None = None
         self._fetched: wire.Weights | None = None
+        self._fetched_at_leaves: int | None = 0  # the learner's departures when the last fetch began (None: again)
 
     # -- weights: never block the loop; at most one fetch in flight ------------------------------------------
     def _maybe_fetch(self) -> None:
-        if self.policy.version != wire.NO_WEIGHTS or (self._fetch and self._fetch.is_alive()):
+        if self._fetch and self._fetch.is_alive():
             return
+        # No weights yet, or the learner is back after being away (a partition, a restart): ask for its newest
+        # at once instead of waiting up to publish_every updates for the next put (docs/multihost.md).
+        back = self.weights.learner_leaves != self._fetched_at_leaves and self.learner_present()
+        if self.policy.version != wire.NO_WEIGHTS and not back:
+            return
+        self._fetched_at_leaves = self.weights.learner_leaves
 
         def fetch():
             self._fetched = bus.fetch_latest_weights(self.session, self.cfg.rig, timeout=1.0, counter=self.counter)
+            if self._fetched is None and back:
+                self._fetched_at_leaves = None  # its queryable is not back yet: ask again on a later step
 
         self._fetch = threading.Thread(target=fetch, daemon=True)
         self._fetch.start()
@@ -263,20 +277,16 @@ class Actor:
             v = msg.values
             if isinstance(v.get("updates"), int | float):
                 self.learner_updates = int(v["updates"])
-            if "wanted_transitions" in v and "inserted" in v:
-                share = max(1, int(v.get("actors_live", 1)) or 1)
-                # What this actor stepped and has not shipped is not in `inserted` yet: without this, each
-                # Stats that arrived before our buffer or open segment did would grant the same credit again.
-                self.credit = (float(v["wanted_transitions"]) - float(v["inserted"])) / share - self.unshipped_steps
-                self.steps_since_credit = 0
-        if self.credit is None:
+            # What this actor stepped and has not shipped is not in `inserted` yet (transport/credit.py).
+            self.credit.read(v, pending=self.unshipped_steps)
+        if self.credit.credit is None:
             # No word from a learner yet (start-up: it is still importing torch). Produce no more than its
             # share of a default learning_starts: a fast replay actor would otherwise buffer tens of
             # thousands of random steps that the learner then works through for minutes at the replay ratio.
             return self.env_steps >= self.initial_allowance
         if not self.learner_present():
             return False  # a learner seen before and gone: keep running into the drop-oldest buffer
-        return self.steps_since_credit >= self.credit
+        return not self.credit.allows()
 
     def progress_figures(self, now: float | None = None) -> dict:
         """The progress line's figures; env steps/s over the time since the previous call."""
@@ -337,7 +347,7 @@ class Actor:
                 action = int(self.policy.act(obs[None])[0])
             obs, reward, terminated, truncated, info = self.env.step(action)
             self.env_steps += 1
-            self.steps_since_credit += 1
+            self.credit.spend()
             self.unshipped_steps += 1
             t_in_episode += 1
             ep_return += float(reward)
@@ -397,6 +407,9 @@ def parse_args(argv=None) -> tuple[ActorConfig, argparse.Namespace]:
                    help="act with this checkpoint (file, or the run folder of facefind train / the learner) "
                         "and ignore weights on the bus")
     p.add_argument("--max-episodes", type=cliargs.positive_int, default=None)
+    p.add_argument("--buffer-segments", type=cliargs.positive_int, default=d.buffer_segments, metavar="N",
+                   help=f"segments kept while the learner is away (a partition, a restart); past it the oldest "
+                        f"are dropped and counted (default {d.buffer_segments}; up to 150 kB each)")
     p.add_argument("--evaluate", action="store_true", help="run as the evaluator (greedy, held-out starts)")
     p.add_argument("--eval-every", type=cliargs.positive_int, default=5000,
                    help="evaluator: every this many weights versions")
@@ -436,7 +449,8 @@ def parse_args(argv=None) -> tuple[ActorConfig, argparse.Namespace]:
                       env=a.env, dataset=None if a.dataset is None else str(a.dataset), persons=a.persons,
                       connect=tuple(a.connect or ActorConfig.connect), mode=a.mode, index=a.index,
                       n_actors=a.n_actors, epsilon=a.epsilon, seed=a.seed, max_episodes=a.max_episodes,
-                      weights=a.weights, progress_every=a.progress_every, device=a.device)
+                      weights=a.weights, progress_every=a.progress_every, device=a.device,
+                      buffer_segments=a.buffer_segments)
     return cfg, a
 
 

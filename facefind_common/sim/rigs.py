@@ -159,7 +159,7 @@ class ArmRig(_Rig):
         self.scene = Scene(Camera(c.width, c.height, c.fov_v_deg), *_lit(variant, draw), variant)
         try:
             self.placement = self._placement()
-            self.scene.add_person(self.spec, self.placement, c.face_size, c.face_px)
+            self.scene.add_person(self.spec, self.placement, c.face_size, c.face_px, draw)
             self.arm = XArm6(self.scene.client, c.base_position, (0, 0, 0, 1), c.tool_offset, c.arm_visuals, c.ik)
         except BaseException:
             self.scene.close()
@@ -250,7 +250,7 @@ class PtzRig(_Rig):
         self.scene = Scene(Camera(c.width, c.height, c.fov_v_deg), *_lit(variant, draw), variant)
         try:
             self.placement = self._placement()
-            self.scene.add_person(self.spec, self.placement, c.face_size, c.face_px)
+            self.scene.add_person(self.spec, self.placement, c.face_size, c.face_px, draw)
         except BaseException:
             self.scene.close()
             raise

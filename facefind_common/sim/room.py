@@ -33,6 +33,7 @@ class RoomConfig:
     wall_colours: tuple[tuple[float, float, float], ...] = ((0.80, 0.78, 0.72), (0.64, 0.72, 0.76))  # per variant
     ceiling_colour: tuple[float, float, float] = (0.92, 0.92, 0.90)
     floor_tile: float = 0.5  # m
+    photo_seed: int = -1  # >= 0: walls and floor from real photographs drawn with this seed (textures.py)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -63,6 +64,31 @@ def wall_texture(colour, seed: int, height: float) -> np.ndarray:
     skirting = int(TILE * (1.0 - 0.10 / height))  # rows below z = 0.10 m (row 0 is the top)
     img[skirting:] = np.asarray(colour, np.float32) * 0.45
     return img
+
+
+PHOTO_PX_PER_M = 128  # photo walls: texture resolution (the back wall is 8 m x 3 m: 1024 x 384 px)
+
+
+def photo_tiles(cfg: RoomConfig, wall_colour, frames) -> list[np.ndarray]:
+    """Floor, ceiling and walls textured from real photographs (textures.py), drawn from cfg.photo_seed;
+    the wall colour (with its randomised shift) tints the walls. Sized by each face's size in metres."""
+    from facefind_common.sim import textures
+
+    rng = np.random.default_rng(cfg.photo_seed)
+    floor_colour = np.asarray(cfg.floor_colour) * rng.uniform(0.7, 1.3, 3)
+    tiles = []
+    for k, (_, a, b) in enumerate(frames):
+        wa, hb = float(np.linalg.norm(a)), float(np.linalg.norm(b))
+        size = (max(16, int(wa * PHOTO_PX_PER_M)), max(16, int(hb * PHOTO_PX_PER_M)))
+        if k == FLOOR:
+            size = (size[0] * 3 // 4, size[1] * 3 // 4)
+            tiles.append(textures.floor_photo_texture(rng, size, wa, np.clip(floor_colour, 0.05, 1.0)))
+        elif k == CEILING:
+            tiles.append(np.ones((16, 16, 3), np.float32) * np.asarray(cfg.ceiling_colour))
+        else:
+            tint = np.clip(np.asarray(wall_colour) * rng.uniform(0.8, 1.2, 3), 0.05, 1.0)
+            tiles.append(textures.wall_photo_texture(rng, size, hb, wa, tint))
+    return tiles
 
 
 def _face_frames(c: RoomConfig) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
@@ -131,9 +157,12 @@ class Backdrop:
     def _tiles(self, light_direction, light_colour, ambient, diffuse, variant) -> list[np.ndarray]:
         c = self.cfg
         wall = c.wall_colours[variant]
-        tiles = [floor_texture(c, 11), np.ones((TILE, TILE, 3), np.float32) * np.asarray(c.ceiling_colour),
-                 wall_texture(wall, 23 + variant, c.ceiling), wall_texture(wall, 29, c.ceiling),
-                 wall_texture(wall, 31, c.ceiling), wall_texture(wall, 37, c.ceiling)]
+        if c.photo_seed >= 0:
+            tiles = photo_tiles(c, wall, self.frames)
+        else:
+            tiles = [floor_texture(c, 11), np.ones((TILE, TILE, 3), np.float32) * np.asarray(c.ceiling_colour),
+                     wall_texture(wall, 23 + variant, c.ceiling), wall_texture(wall, 29, c.ceiling),
+                     wall_texture(wall, 31, c.ceiling), wall_texture(wall, 37, c.ceiling)]
         light = np.asarray(light_direction, float)
         light = light / np.linalg.norm(light)
         out = []
@@ -193,7 +222,8 @@ class Backdrop:
                 continue
             origin, a, b = self.frames[k]
             # Texel (col, row) -> world point -> camera -> pixel, shifted into the ROI.
-            T = np.column_stack([a / (TILE - 1), -b / (TILE - 1), origin + b - eye])
+            th, tw = self.tiles[k].shape[:2]
+            T = np.column_stack([a / (tw - 1), -b / (th - 1), origin + b - eye])
             H = np.array([[1, 0, -x0], [0, 1, -y0], [0, 0, 1]]) @ K @ world_to_cam @ T
             roi = cv2.warpPerspective(self.tiles[k], H, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR,
                                       borderMode=cv2.BORDER_REPLICATE)

@@ -1,4 +1,5 @@
-"""A pybullet world to render: one DIRECT client, one person, the room behind them, and the renderer call.
+"""A pybullet world to render: one DIRECT client, a person (and what a randomisation adds), the room behind
+them, and the renderer call.
 
 World frame: z up, floor at z = 0, cameras near the origin looking along +X, the person standing at +X
 facing the camera (-X), back wall behind them. Every body is static and visual-only (no collision
@@ -152,6 +153,7 @@ class Scene:
         self._textures: dict[str, int] = {}
         self.triangles = 0
         self.face_centre: np.ndarray | None = None
+        self.keyed_bodies: set[int] = set()  # photo cut-outs: their KEY-coloured pixels show the room
         self.last_segmentation: np.ndarray | None = None  # (H, W) int32 body ids of the last frame, -1 = room
 
     # --- building -------------------------------------------------------------------------------------
@@ -207,7 +209,33 @@ class Scene:
             self._lut = lut
         return body
 
-    def add_person(self, spec: dict, where: Placement, face_size: float, face_px: int) -> None:
+    def mesh(self, mesh, centre, orientation, *, texture: int | None = None, rgba=(1, 1, 1, 1),
+             part: int | None = None) -> int:
+        """A triangle mesh (body.Mesh: vertices, normals, uvs, indices) placed at centre/orientation."""
+        vs = p.createVisualShape(p.GEOM_MESH, vertices=mesh.vertices.tolist(), indices=mesh.indices.tolist(),
+                                 uvs=mesh.uvs.tolist(), normals=mesh.normals.tolist(), rgbaColor=list(rgba),
+                                 physicsClientId=self.client)
+        body = self._body(vs, centre, orientation, part, triangles=len(mesh.indices) // 3)
+        if texture is not None:
+            p.changeVisualShape(body, -1, textureUniqueId=texture, physicsClientId=self.client)
+        return body
+
+    def add_person(self, spec: dict, where: Placement, face_size: float, face_px: int, draw=None) -> None:
+        """The person of `spec` standing at `where`, and what a randomisation draw (randomise.SceneDraw)
+        adds around them: a lifelike body (draw.look) or a photo cut-out (draw.cutout) in place of the box
+        figure, furniture, an occluder and other people (people.py). draw None: the box figure alone."""
+        from facefind_common.sim import people
+
+        if draw is not None and draw.cutout is not None:
+            people.add_cutout(self, draw.cutout, where)
+        elif draw is not None and draw.look is not None:
+            people.add_lifelike(self, spec, draw.look, where, face_px)
+        else:
+            self.add_box_person(spec, where, face_size, face_px)
+        if draw is not None:
+            people.add_surroundings(self, draw, where)
+
+    def add_box_person(self, spec: dict, where: Placement, face_size: float, face_px: int) -> None:
         """Primitives for the body, a skin box for the head, and the face photo on a quad on its front.
 
         face_px: texture size of the photo; TinyRenderer samples textures without filtering, so a texture
@@ -286,9 +314,26 @@ class Scene:
             lightSpecularCoeff=light.specular, physicsClientId=self.client)
         rgb = cv2.cvtColor(np.asarray(rgba, np.uint8).reshape(c.height, c.width, 4), cv2.COLOR_RGBA2RGB)
         seg = np.asarray(seg, np.int32).reshape(c.height, c.width)
+        if self.keyed_bodies:
+            seg = self._unkey(rgb, seg)
         self.backdrop.paint(rgb, seg < 0, eye, forward, up)
         self.last_segmentation = seg
         return RenderedFrame(rgb, self.parts_mask(seg))
+
+    def _unkey(self, rgb: np.ndarray, seg: np.ndarray) -> np.ndarray:
+        """TinyRenderer has no alpha: a cut-out's texture is KEY (magenta) outside its mask. Those pixels
+        become background (seg -1) so the room is painted there; shading keeps green near 0 and red, blue
+        well above it, which no pixel inside a mask has (people.KEY_GREEN_MAX)."""
+        from facefind_common.sim.people import is_key
+
+        on = np.isin(seg, list(self.keyed_bodies))
+        if not on.any():
+            return seg
+        keyed = on & is_key(rgb)
+        if keyed.any():
+            seg = seg.copy()
+            seg[keyed] = -1
+        return seg
 
     def parts_mask(self, seg: np.ndarray) -> int:
         lut = self._lut

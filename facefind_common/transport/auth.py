@@ -7,7 +7,9 @@
     DIR/router.json5     a zenohd config (no listen endpoints: the router's --listen decides): usrpwd
                          authentication and `access_control` with default deny (PERMISSIONS below)
     --tls: DIR/ca.pem, ca.key (a private CA), router.pem/key (server certificate for --host names),
-           <role>.pem/key (client certificates, common name = the role): mutual TLS on tls/ endpoints
+           <role>.pem/key (client certificates, common name = the role): mutual TLS on tls/ endpoints;
+           DIR/router.json, the routers' own login: a router meshes with routers on other machines
+           (`--connect`, docs/multihost.md) as the `router` identity (MESH below)
 
 Services find DIR through FACEFIND_SECRETS (Compose and `facefind up` set it); `client_settings(role)`
 turns it into the Zenoh config entries a session needs. Without FACEFIND_SECRETS nothing is added (no auth),
@@ -22,23 +24,40 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import secrets
+import sys
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from facefind_common.transport import keys
+
 ENV = "FACEFIND_SECRETS"
-ROLES = ("learner", "actor", "bridge", "evaluator", "recorder", "operator")
+ROLES = ("learner", "actor", "bridge", "evaluator", "recorder", "operator", "viewer")
 DEFAULT_HOSTS = ("localhost", "127.0.0.1", "router")  # the router certificate's names (Compose: "router")
 
-# Key expressions (any rig). "$*" matches within a chunk: "actor$*" is actor, actor-0, actor-sim...
-TRANSITIONS, EPISODES = "facefind/*/transitions", "facefind/*/episodes"
-WEIGHTS, WEIGHTS_LATEST = "facefind/*/weights", "facefind/*/weights/latest"
-STATS, EVAL, ALIVE = "facefind/*/stats", "facefind/*/eval", "facefind/*/alive"
-CONTROL = ("facefind/*/control", "facefind/*/control/*")
-FIND = "facefind/*/bridge/find"
-EVERYTHING = "facefind/**"
+# Key expressions (any rig), from the one key space (keys.py). "$*" matches within a chunk: "actor$*" is
+# actor, actor-0, actor-sim...
+TRANSITIONS, EPISODES = keys.any_rig(keys.TRANSITIONS), keys.any_rig(keys.EPISODES)
+WEIGHTS, WEIGHTS_LATEST = keys.any_rig(keys.WEIGHTS), keys.any_rig(keys.WEIGHTS, keys.LATEST)
+STATS, EVAL, ALIVE = keys.any_rig(keys.STATS), keys.any_rig(keys.EVAL), keys.any_rig(keys.ALIVE)
+CONTROL = (keys.any_rig(keys.CONTROL), keys.any_rig(keys.CONTROL, "*"))
+FIND = keys.any_rig(keys.BRIDGE, keys.FIND)
+EVERYTHING = keys.everything()
+
+# Meshed routers (TLS only). A router that connects to another is a client of its auth and access control,
+# and zenoh 1.10.2 checks that link on both ends: the accepting router sees the connecting one's login and
+# client certificate, the connecting router only the accepting one's server certificate. So every router
+# logs in as MESH (DIR/router.json), shows router.pem (issued for server and client use) as its client
+# certificate, and each end matches the link by the certificate's common name MESH: one subject, allowed
+# every message both ways. Roles are checked where they enter the mesh, by their own router; what crosses
+# a router link was checked there. Without TLS the connecting end cannot tell its peer router from anyone
+# (a usrpwd login goes one way only), so there is no mesh without --tls.
+MESH = "router"
+MESH_MESSAGES = ("put", "delete", "declare_subscriber", "query", "declare_queryable", "reply", "liveliness_token",
+                 "declare_liveliness_subscriber", "liveliness_query")
 
 
 @dataclass(frozen=True)
@@ -71,6 +90,10 @@ PERMISSIONS: dict[str, Grant] = {
     # The operator (`facefind up`'s status board, alive, status, tools) steers: control and the bridge's find;
     # it reads everything (reading is not what the access control protects, see docs/security.md).
     "operator": Grant(None, publish=CONTROL, query=(FIND, WEIGHTS_LATEST), subscribe=(EVERYTHING,)),
+    # The live view: reads what it shows and asks for the newest weights; it publishes nothing, so a browser
+    # tab (or whoever holds its password) can watch but never stop, steer or teach anything.
+    "viewer": Grant(None, subscribe=(f"{TRANSITIONS}/*", f"{EPISODES}/*", f"{STATS}/*", EVAL, WEIGHTS),
+                    query=(WEIGHTS_LATEST,)),
 }
 
 
@@ -117,6 +140,11 @@ def access_control(tls: bool = False) -> dict[str, Any]:
             subject["cert_common_names"] = [role]
         subjects.append(subject)
         policies.append({"id": role, "subjects": [role], "rules": [r["id"] for r in own_rules]})
+    if tls:
+        rules.append({"id": f"{MESH}-all", "permission": "allow", "messages": list(MESH_MESSAGES),
+                      "flows": ["ingress", "egress"], "key_exprs": [EVERYTHING]})
+        subjects.append({"id": MESH, "cert_common_names": [MESH]})
+        policies.append({"id": MESH, "subjects": [MESH], "rules": [f"{MESH}-all"]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
             "policies": policies}
 
@@ -135,7 +163,11 @@ def router_config(folder: Path, tls: bool = False) -> dict[str, Any]:
     if tls:
         config["transport"]["link"] = {"tls": {
             "root_ca_certificate": str(folder / "ca.pem"), "listen_certificate": str(folder / "router.pem"),
-            "listen_private_key": str(folder / "router.key"), "enable_mtls": True}}
+            "listen_private_key": str(folder / "router.key"), "enable_mtls": True,
+            # --connect to a peer router: the same certificate as its client certificate, and its login
+            "connect_certificate": str(folder / "router.pem"), "connect_private_key": str(folder / "router.key")}}
+        mesh = _credentials(folder, MESH)
+        config["transport"]["auth"]["usrpwd"].update({"user": mesh["user"], "password": mesh["password"]})
     return config
 
 
@@ -145,6 +177,17 @@ def router_config(folder: Path, tls: bool = False) -> dict[str, Any]:
 
 class SecretsError(RuntimeError):
     """A secrets folder that cannot be used (missing role file, unreadable JSON)."""
+
+
+class SecretsEnvError(SystemExit):
+    """$FACEFIND_SECRETS names no usable secrets folder: the deployment's mistake, not a bug. Raised where a
+    session is about to open (start-up), after one line on stderr; a SystemExit with status 2 (a bad
+    setting, like a bad argument), so every command and service ends with that line, not a traceback."""
+
+    def __init__(self, message: str):
+        print(f"error: {message}", file=sys.stderr, flush=True)
+        super().__init__(2)
+        self.message = message
 
 
 def _write_private(path: Path, data: bytes | str) -> None:
@@ -158,17 +201,39 @@ def _write_private(path: Path, data: bytes | str) -> None:
     os.replace(tmp, path)
 
 
+_DNS_LABEL = re.compile(r"(?!-)[A-Za-z0-9-]{1,63}(?<!-)")
+
+
+def host_name(text: str) -> str:
+    """`text` if it is an IP address or a DNS name (RFC 1123 labels, 253 characters at most), for the router
+    certificate; ValueError otherwise (an empty name, spaces, a URL...)."""
+    import ipaddress
+
+    try:
+        return str(ipaddress.ip_address(text))
+    except ValueError:
+        pass
+    name = text[:-1] if text.endswith(".") else text
+    if not name or len(name) > 253 or not all(_DNS_LABEL.fullmatch(label) for label in name.split(".")):
+        raise ValueError(f"{text!r} is neither an IP address nor a DNS name (letters, digits, '-' and dots)")
+    return name
+
+
 def init_secrets(folder: str | Path, *, tls: bool = False, force: bool = False,
                  hosts: Iterable[str] = ()) -> list[Path]:
     """Creates (or completes) a secrets folder; returns the files written. Existing credentials and
     certificates are kept unless `force`; users.txt and router.json5 are always rewritten from them.
     `hosts`: extra names (DNS or IP) for the router certificate, beside DEFAULT_HOSTS."""
+    try:
+        hosts = [host_name(h) for h in hosts]
+    except ValueError as e:
+        raise SecretsError(f"--host: {e}") from None
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     os.chmod(folder, 0o700)
     written: list[Path] = []
     users = []
-    for role in ROLES:
+    for role in (*ROLES, MESH) if tls else ROLES:
         path = folder / f"{role}.json"
         if force or not path.exists():
             _write_private(path, json.dumps({"user": role, "password": secrets.token_urlsafe(24)}) + "\n")
@@ -243,14 +308,23 @@ def ensure_certificates(folder: Path, hosts: Iterable[str] = DEFAULT_HOSTS, forc
             return set()
         return {str(n) for n in san.get_values_for_type(x509.DNSName) + san.get_values_for_type(x509.IPAddress)}
 
-    # The router certificate keeps its names and gains new --host ones (then it is issued again).
+    def usable_as_client(cert_path: Path) -> bool:
+        try:
+            usages = x509.load_pem_x509_certificate(cert_path.read_bytes()).extensions.get_extension_for_class(
+                x509.ExtendedKeyUsage).value
+        except (OSError, ValueError, x509.ExtensionNotFound):
+            return False
+        return ExtendedKeyUsageOID.CLIENT_AUTH in usages
+
+    # The router certificate keeps its names and gains new --host ones (then it is issued again); one issued
+    # for server use only (before meshes) is issued again for both.
     had = set() if new_ca else names_of(folder / "router.pem")
     router_names = [*sorted(had), *(h for h in dict.fromkeys(map(canonical, hosts)) if h not in had)]
 
     def issue(stem: str, common_name: str, server: bool) -> None:
         cert_path, key_path = folder / f"{stem}.pem", folder / f"{stem}.key"
         if (not new_ca and cert_path.exists() and key_path.exists()
-                and not (server and set(router_names) - had)):
+                and not (server and (set(router_names) - had or not usable_as_client(cert_path)))):
             return
         key = ec.generate_private_key(ec.SECP256R1())
         builder = (x509.CertificateBuilder()
@@ -259,8 +333,9 @@ def ensure_certificates(folder: Path, hosts: Iterable[str] = DEFAULT_HOSTS, forc
                    .not_valid_before(now - datetime.timedelta(minutes=5))
                    .not_valid_after(now + datetime.timedelta(days=CERT_DAYS))
                    .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-                   .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH if server
-                                                         else ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False))
+                   .add_extension(x509.ExtendedKeyUsage(  # a router is also its peer router's client (MESH)
+                       [ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH] if server
+                       else [ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False))
         if server:
             names: list[x509.GeneralName] = []
             for host in router_names:
@@ -292,9 +367,18 @@ def _credentials(folder: Path, role: str) -> dict[str, str]:
 
 
 def secrets_dir(explicit: str | Path | None = None) -> Path | None:
-    """The secrets folder in use: `explicit` (a --secrets flag), else $FACEFIND_SECRETS, else None (no auth)."""
-    value = explicit if explicit is not None else os.environ.get(ENV)
-    return Path(value) if value else None
+    """The secrets folder in use: `explicit` (a --secrets flag), else $FACEFIND_SECRETS, else None (no auth).
+    A $FACEFIND_SECRETS that is not a folder raises SecretsEnvError (one line, exit 2)."""
+    if explicit is not None:
+        return Path(explicit) if explicit else None
+    value = os.environ.get(ENV)
+    if not value:
+        return None
+    path = Path(value)
+    if not path.is_dir():
+        what = "is a file, not a folder" if path.exists() else "no such folder"
+        raise SecretsEnvError(f"{ENV}={value}: {what} (`facefind secrets init DIR` writes one; empty: no auth)")
+    return path
 
 
 def client_settings(role: str, folder: str | Path | None = None) -> dict[str, Any]:
@@ -306,7 +390,12 @@ def client_settings(role: str, folder: str | Path | None = None) -> dict[str, An
     path = secrets_dir(folder)
     if path is None:
         return {}
-    creds = _credentials(path, role)
+    try:
+        creds = _credentials(path, role)
+    except SecretsError as e:
+        if folder is None:  # from the environment: the deployment's to fix, one line
+            raise SecretsEnvError(f"{ENV}: {e}") from None
+        raise
     out: dict[str, Any] = {"transport/auth/usrpwd/user": creds["user"],
                            "transport/auth/usrpwd/password": creds["password"]}
     if (path / f"{role}.pem").exists() and (path / "ca.pem").exists():
@@ -315,9 +404,3 @@ def client_settings(role: str, folder: str | Path | None = None) -> dict[str, An
                     "transport/link/tls/connect_private_key": str((path / f"{role}.key").resolve()),
                     "transport/link/tls/enable_mtls": True})
     return out
-
-
-def router_config_file(folder: str | Path | None = None) -> Path | None:
-    """DIR/router.json5 of the configured secrets folder, or None."""
-    path = secrets_dir(folder)
-    return None if path is None else path / "router.json5"

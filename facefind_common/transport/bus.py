@@ -1,18 +1,7 @@
-"""The Zenoh bus: key space, sessions, and the few messaging patterns the services share.
+"""The Zenoh bus: sessions, and the few messaging patterns the services share.
 
-Key space (<rig> is "arm" or "ptz"; ids match wire.ID_PATTERN, so they are single key chunks):
-
-| key                                 | kind       | payload        | congestion | from -> to                  |
-|-------------------------------------|------------|----------------|------------|-----------------------------|
-| facefind/<rig>/transitions/<actor>  | pub/sub    | Transitions    | BLOCK      | actor -> learner, recorder  |
-| facefind/<rig>/episodes/<actor>     | pub/sub    | EpisodeStats   | BLOCK      | actor -> learner, recorder  |
-| facefind/<rig>/weights              | pub/sub    | Weights        | DROP       | learner -> actors           |
-| facefind/<rig>/weights/latest       | queryable  | Weights        | -          | learner answers any joiner  |
-| facefind/<rig>/stats/<component>    | pub/sub    | Stats          | DROP       | any -> recorder             |
-| facefind/<rig>/eval                 | pub/sub    | EvalResult     | BLOCK      | evaluator -> recorder       |
-| facefind/<rig>/alive/<component>    | liveliness | (token)        | -          | every service               |
-| facefind/<rig>/control              | pub/sub    | Control        | BLOCK      | operator -> all of a rig    |
-| facefind/<rig>/control/<component>  | pub/sub    | Control        | BLOCK      | operator -> one component   |
+The key space (every key, with its payload and direction) is defined once in transport/keys.py; its key
+functions are re-exported here (bus.transitions_key, ...) for the services.
 
 Congestion control, per key kind (`QOS`):
 - transitions, episodes, eval, control: BLOCK. Experience is the learner's data and DROP discards it
@@ -46,7 +35,6 @@ from __future__ import annotations
 
 import json
 import queue
-import re
 import signal
 import threading
 import time
@@ -57,77 +45,25 @@ from typing import Any
 
 import zenoh
 
-from facefind_common.transport.wire import ID_PATTERN, RIGS, DecodeCounter, Message, Weights
+from facefind_common.transport import keys
+from facefind_common.transport.keys import (  # noqa: F401 - the key space, re-exported for the services
+    ROOT,
+    alive_key,
+    control_key,
+    episodes_key,
+    eval_key,
+    key_kind,
+    membership_topic,
+    stats_key,
+    transitions_key,
+    weights_key,
+    weights_latest_key,
+)
+from facefind_common.transport.wire import DecodeCounter, Message, Weights
 
-ROOT = "facefind"
 LEASE_MS = 3000  # a hung peer is noticed within this; keep-alives go every LEASE_MS / 4
 CONNECT_TIMEOUT_S = 5.0  # how long a client's open() keeps trying to reach its router
 MODES = ("peer", "client", "router")
-
-
-# ---------------------------------------------------------------------------------------------------------
-# Key space
-
-
-def _chunk(what: str, value: str, wildcard: bool) -> str:
-    if wildcard and value == "*":
-        return value
-    if not isinstance(value, str) or not re.fullmatch(ID_PATTERN, value):
-        raise ValueError(f"{what} {value!r} must match {ID_PATTERN}" + (" or be '*'" if wildcard else ""))
-    return value
-
-
-def _rig(rig: str, wildcard: bool = True) -> str:
-    if rig in RIGS or (wildcard and rig == "*"):
-        return rig
-    raise ValueError(f"rig {rig!r} not one of {RIGS}")
-
-
-def transitions_key(rig: str, actor: str = "*") -> str:
-    return f"{ROOT}/{_rig(rig)}/transitions/{_chunk('actor', actor, True)}"
-
-
-def episodes_key(rig: str, actor: str = "*") -> str:
-    return f"{ROOT}/{_rig(rig)}/episodes/{_chunk('actor', actor, True)}"
-
-
-def weights_key(rig: str) -> str:
-    return f"{ROOT}/{_rig(rig, wildcard=False)}/weights"
-
-
-def weights_latest_key(rig: str) -> str:
-    return f"{ROOT}/{_rig(rig, wildcard=False)}/weights/latest"
-
-
-def stats_key(rig: str, component: str = "*") -> str:
-    return f"{ROOT}/{_rig(rig)}/stats/{_chunk('component', component, True)}"
-
-
-def eval_key(rig: str) -> str:
-    return f"{ROOT}/{_rig(rig)}/eval"
-
-
-def alive_key(rig: str, component: str = "*") -> str:
-    return f"{ROOT}/{_rig(rig)}/alive/{_chunk('component', component, True)}"
-
-
-def control_key(rig: str, component: str | None = None) -> str:
-    """The rig-wide control key, or one component's. A service subscribes to both."""
-    base = f"{ROOT}/{_rig(rig)}/control"
-    return base if component is None else f"{base}/{_chunk('component', component, False)}"
-
-
-def membership_topic(rig: str) -> str:
-    """The recording's (and live view's) join/leave events of a rig: no bus key, a topic of the mirrors."""
-    return f"{ROOT}/{rig}/membership"
-
-
-def key_kind(key: str) -> str:
-    """'facefind/arm/transitions/a0' -> 'transitions'."""
-    parts = str(key).split("/")
-    if len(parts) < 3 or parts[0] != ROOT:
-        raise ValueError(f"{key!r} is not a {ROOT}/<rig>/<kind>/... key")
-    return parts[2]
 
 
 @dataclass(frozen=True)
@@ -139,12 +75,12 @@ class Qos:
 
 _CC, _P = zenoh.CongestionControl, zenoh.Priority
 QOS: dict[str, Qos] = {
-    "transitions": Qos(_CC.BLOCK, _P.DATA),
-    "episodes": Qos(_CC.BLOCK, _P.DATA),
-    "eval": Qos(_CC.BLOCK, _P.DATA),
-    "weights": Qos(_CC.DROP, _P.DATA_HIGH),
-    "stats": Qos(_CC.DROP, _P.DATA_LOW),
-    "control": Qos(_CC.BLOCK, _P.INTERACTIVE_HIGH, express=True),  # never queued behind frames
+    keys.TRANSITIONS: Qos(_CC.BLOCK, _P.DATA),
+    keys.EPISODES: Qos(_CC.BLOCK, _P.DATA),
+    keys.EVAL: Qos(_CC.BLOCK, _P.DATA),
+    keys.WEIGHTS: Qos(_CC.DROP, _P.DATA_HIGH),
+    keys.STATS: Qos(_CC.DROP, _P.DATA_LOW),
+    keys.CONTROL: Qos(_CC.BLOCK, _P.INTERACTIVE_HIGH, express=True),  # never queued behind frames
 }
 
 
@@ -197,9 +133,10 @@ def session_config(mode: str = "peer", connect: Iterable[str] = (), listen: Iter
         settings["scouting/delay"] = 0  # open() otherwise waits 500 ms for scouting answers
     if mode == "client":
         settings["connect/timeout_ms"] = int(connect_timeout_s * 1000)
-        # After its router is lost a client retries every period (1 s doubling to 4 s by default: up to 4 s
-        # after the router is back); 250 ms doubling to 1 s here. The retry object goes in whole: its
-        # sub-keys are "unknown key" to insert_json5 in 1.10.
+    if mode == "client" or (mode == "router" and connect):
+        # After its router (a router: its peer router) is lost a client retries every period (1 s doubling to
+        # 4 s by default: up to 4 s after the router is back); 250 ms doubling to 1 s here. The retry object
+        # goes in whole: its sub-keys are "unknown key" to insert_json5 in 1.10.
         settings["connect/retry"] = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
     settings.update(extra or {})
     for path, value in settings.items():
@@ -228,15 +165,17 @@ def open_session(mode: str = "peer", connect: Iterable[str] = (), listen: Iterab
 
 def run_router(listen: Iterable[str], *, stop: threading.Event | None = None, extra: dict[str, Any] | None = None,
                lease_ms: int = LEASE_MS, on_ready: Callable[[], None] | None = None,
-               config_file: str | None = None) -> None:
+               config_file: str | None = None, connect: Iterable[str] = ()) -> None:
     """A Python session in router mode, until `stop` is set or (in the main thread) SIGINT/SIGTERM.
     `config_file`: a zenohd-style json5 config (e.g. `facefind secrets init`'s router.json5: auth and access
-    control); `listen` overrides its listen endpoints."""
+    control); `listen` overrides its listen endpoints. `connect`: peer routers to mesh with (kept retrying
+    while they are unreachable; docs/multihost.md)."""
     stop = stop or threading.Event()
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: stop.set())
-    with open_session("router", listen=listen, extra=extra, lease_ms=lease_ms, config_file=config_file):
+    with open_session("router", connect=connect, listen=listen, extra=extra, lease_ms=lease_ms,
+                      config_file=config_file):
         if on_ready is not None:
             on_ready()
         while not stop.wait(0.2):
@@ -252,19 +191,25 @@ class Inbox:
     service decodes on its own thread with `get`/`drain`. When the queue is full the new sample is dropped
     and counted as "inbox_full" in `counter` (blocking instead would stall the link, see module doc).
     Memory is bounded by capacity x the largest payload (256 x 149 kB = 38 MB for 20-step Transitions).
+    `admit(key, payload_bytes) -> bool`, if given, runs first on Zenoh's thread (keep it quick): False drops
+    the sample unread (the learner's per-source quota and size limit; admit counts its own drops).
     """
 
     def __init__(self, session: zenoh.Session, key: str, *, capacity: int = 256,
-                 expect: type[Message] | None = None, counter: DecodeCounter | None = None):
+                 expect: type[Message] | None = None, counter: DecodeCounter | None = None,
+                 admit: Callable[[str, int], bool] | None = None):
         self.key = key
         self.expect = expect
         self.counter = counter or DecodeCounter()
+        self.admit = admit
         self._queue: queue.Queue[tuple[str, bytes]] = queue.Queue(maxsize=capacity)
         self._closed = False
         self._sub = session.declare_subscriber(key, zenoh.handlers.Callback(self._on_sample, indirect=False))
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         if self._closed or sample.kind != zenoh.SampleKind.PUT:
+            return
+        if self.admit is not None and not self.admit(str(sample.key_expr), len(sample.payload)):
             return
         if self._queue.full():  # drop before copying the payload (150 kB per transitions segment)
             self.counter.count("inbox_full", f"inbox {self.key} full")
@@ -329,23 +274,77 @@ def is_newer(candidate: Weights, current: Weights | None) -> bool:
     return current is None or candidate.run != current.run or candidate.version > current.version
 
 
-class LatestQueryable:
-    """Answers queries on `key` with the last payload `set()`; an error reply before the first one."""
+NOT_MODIFIED = b"not modified"  # weights/latest's error reply to a querier that has the current version
+RATE_LIMITED = b"rate limited"  # ... to a querier past its full answers per second
 
-    def __init__(self, session: zenoh.Session, key: str):
+
+@dataclass(frozen=True)
+class AnswerLimits:
+    """Full answers of a LatestQueryable. A querier names itself with the `id` parameter (fetch_latest_weights
+    sends its session's zid; Zenoh tells a queryable nothing about who asks), so a sender cycling ids gets
+    past its own bucket but not the total one: 8 full 3.5 MB weights answers per second at most, about 28 MB/s,
+    where a flood of a few-byte queries drew 1.5 GB/s. A joiner needs one answer; weights go out on the
+    weights key every publish_every updates anyway."""
+
+    per_querier_rate: float = 1.0  # full answers per second per querier id
+    per_querier_burst: float = 4.0
+    total_rate: float = 8.0  # all queriers together
+    total_burst: float = 16.0
+    max_queriers: int = 1024  # buckets kept (least recently used go first)
+
+
+class LatestQueryable:
+    """Answers queries on `key` with the last payload `set()`; an error reply before the first one.
+
+    A query with the parameter `have=<tag>` equal to the current payload's tag (WeightsPublisher: run:version)
+    gets the small NOT_MODIFIED error reply; full answers are limited per querier (`id=<querier>`, else one
+    shared "anonymous" bucket) and in total by `limits`: past them a RATE_LIMITED error reply. `counts`:
+    full, not_modified, rate_limited, not_ready."""
+
+    def __init__(self, session: zenoh.Session, key: str, limits: AnswerLimits | None = None):
+        from facefind_common.utils.ratelimit import KeyedBuckets, TokenBucket
+
         self.key = key
-        self._latest: bytes | None = None
+        self.limits = limits or AnswerLimits()
+        self._latest: tuple[bytes, str | None] | None = None
+        self._per_querier = KeyedBuckets(self.limits.per_querier_rate, self.limits.per_querier_burst,
+                                         self.limits.max_queriers)
+        self._total = TokenBucket(self.limits.total_rate, self.limits.total_burst)
+        self._lock = threading.Lock()
+        self.counts: dict[str, int] = {"full": 0, "not_modified": 0, "rate_limited": 0, "not_ready": 0}
         self._queryable = session.declare_queryable(key, zenoh.handlers.Callback(self._on_query, indirect=False))
 
-    def set(self, payload: bytes) -> None:
-        self._latest = payload  # one reference swap: atomic under the GIL
+    def set(self, payload: bytes, tag: str | None = None) -> None:
+        self._latest = (payload, tag)  # one reference swap: atomic under the GIL
+
+    def _count(self, what: str) -> None:
+        with self._lock:
+            self.counts[what] += 1
 
     def _on_query(self, query: zenoh.Query) -> None:
         latest = self._latest
         if latest is None:
+            self._count("not_ready")
             query.reply_err(b"nothing published yet")
-        else:
-            query.reply(self.key, latest)
+            return
+        payload, tag = latest
+        try:
+            params = query.parameters
+            have, querier = params.get("have"), (params.get("id") or "anonymous")[:64]
+        except Exception:  # noqa: BLE001 - parameters a sender made up: answer as to an anonymous querier
+            have, querier = None, "anonymous"
+        if tag is not None and have == tag:
+            self._count("not_modified")
+            query.reply_err(NOT_MODIFIED)
+            return
+        with self._lock:
+            allowed = self._per_querier.take(querier) and self._total.take()
+        if not allowed:
+            self._count("rate_limited")
+            query.reply_err(RATE_LIMITED)
+            return
+        self._count("full")
+        query.reply(self.key, payload)
 
     def close(self) -> None:
         self._queryable.undeclare()
@@ -355,9 +354,9 @@ class WeightsPublisher:
     """Learner side: each Weights goes out on <rig>/weights (DROP, latest-only) and becomes the answer of
     <rig>/weights/latest."""
 
-    def __init__(self, session: zenoh.Session, rig: str):
+    def __init__(self, session: zenoh.Session, rig: str, limits: AnswerLimits | None = None):
         self._publisher = declare_publisher(session, weights_key(rig))
-        self._latest = LatestQueryable(session, weights_latest_key(rig))
+        self._latest = LatestQueryable(session, weights_latest_key(rig), limits)
 
     def wait_for_subscribers(self, timeout: float) -> bool:
         """True once a subscriber of the weights is known (a put before that reaches nobody)."""
@@ -365,9 +364,14 @@ class WeightsPublisher:
 
     def publish(self, weights: Weights) -> int:
         payload = weights.encode()
-        self._latest.set(payload)
+        self._latest.set(payload, weights_tag(weights))
         self._publisher.put(payload)
         return len(payload)
+
+    @property
+    def latest_counts(self) -> dict[str, int]:
+        """weights/latest's replies so far: full, not_modified, rate_limited, not_ready."""
+        return dict(self._latest.counts)
 
     def close(self) -> None:
         self._latest.close()
@@ -407,6 +411,11 @@ class WeightsSubscriber:
         else:
             self._learner_leaves += 1
 
+    @property
+    def learner_leaves(self) -> int:
+        """How often the learner's liveliness token has left (a crash, a restart, a partition) so far."""
+        return self._learner_leaves
+
     def offer(self, weights: Weights | None) -> Weights | None:
         """Takes `weights` (e.g. from fetch_latest_weights) if newer than the current and of the run it
         follows (or of a restarted learner's new run); returns it if so."""
@@ -440,12 +449,19 @@ class WeightsSubscriber:
         self.close()
 
 
+def weights_tag(weights: Weights) -> str:
+    """What a querier that holds `weights` sends as `have`: 'run:version'."""
+    return f"{weights.run}:{weights.version}"
+
+
 def fetch_latest_weights(session: zenoh.Session, rig: str, timeout: float = 2.0,
-                         counter: DecodeCounter | None = None) -> Weights | None:
-    """Asks <rig>/weights/latest; the newest valid answer, or None when nobody has weights within timeout."""
+                         counter: DecodeCounter | None = None, have: Weights | None = None) -> Weights | None:
+    """Asks <rig>/weights/latest; the newest valid answer, or None when nobody has weights within timeout
+    (or, with `have`, when the learner's are still those: a small "not modified" reply, no 3.5 MB)."""
     counter = counter or DecodeCounter()
     best: Weights | None = None
-    for reply in session.get(weights_latest_key(rig), timeout=timeout):
+    params = f"id={session.info.zid()}" + ("" if have is None else f";have={weights_tag(have)}")
+    for reply in session.get(f"{weights_latest_key(rig)}?{params}", timeout=timeout):
         if reply.ok is None:
             continue  # the learner has not published yet
         weights = counter.decode(reply.ok.payload.to_bytes(), expect=Weights)

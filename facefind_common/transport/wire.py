@@ -576,6 +576,7 @@ class Weights(Message):
     """The learner's online network: safetensors bytes of one float dtype, a version monotonic per run."""
 
     TYPE: ClassVar[str] = "weights"
+    VERSION: ClassVar[int] = 2  # v2: `arch` in the checkpoints' fingerprint format (v1 had a second format)
     FIELDS: ClassVar[dict[str, Any]] = {
         "version": _Int(0),
         "run": _ID,
@@ -624,9 +625,11 @@ class Weights(Message):
 
 
 def arch_fingerprint(state_dict: Mapping[str, Any]) -> str:
-    """A short hash of tensor names and shapes: equal for two networks whose weights are interchangeable."""
-    layout = sorted((name, [int(d) for d in t.shape]) for name, t in state_dict.items())
-    return "sha256:" + hashlib.sha256(json.dumps(layout).encode()).hexdigest()[:16]
+    """A short hash of tensor names and shapes (not values): equal for two networks whose weights are
+    interchangeable. The one architecture fingerprint: Weights.arch, and (rl.network.fingerprint) the one
+    checkpoints and weights files store, so it must not change format."""
+    spec = ";".join(f"{name}:{tuple(int(d) for d in t.shape)}" for name, t in state_dict.items())
+    return hashlib.sha256(spec.encode()).hexdigest()[:16]
 
 
 def _check_safetensors(data: bytes, dtype: str) -> None:

@@ -29,10 +29,11 @@ def _die_with_parent(nice: int = 0) -> None:  # runs in the child between fork a
 
 class Child:
     """`nice`: added to the child's CPU niceness (0: the parent's), for services that should only take what
-    the others leave."""
+    the others leave. `own_session`: the child leaves the terminal's process group, so a Ctrl-C reaches only
+    the parent, which then stops it in its own time (`facefind find` stops the camera before its emulator)."""
 
     def __init__(self, name: str, argv: list[str], log: Path | None = None, env: dict | None = None,
-                 nice: int = 0):
+                 nice: int = 0, own_session: bool = False):
         self.name = name
         self.argv = argv
         self.nice = nice
@@ -40,7 +41,8 @@ class Child:
         self._log = open(log, "ab") if log else subprocess.DEVNULL
         full_env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
         self.proc = subprocess.Popen(argv, stdout=self._log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                     env=full_env, preexec_fn=functools.partial(_die_with_parent, nice))
+                                     env=full_env, preexec_fn=functools.partial(_die_with_parent, nice),
+                                     start_new_session=own_session)
 
     @property
     def alive(self) -> bool:

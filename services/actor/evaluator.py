@@ -17,7 +17,6 @@ import math
 import threading
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from facefind_common.rl import checkpoint as ckpt
@@ -61,11 +60,8 @@ class Evaluator:
         res = evaluate(self.env, self.policy.act, episodes=self.episodes, iteration=self.policy.version,
                        seed=self.seed)
         with_q = self.policy.q_values(self.probe_obs)
-        msg = wire.EvalResult(iteration=self.policy.version, avg_steps=res.avg_steps, avg_reward=res.avg_reward,
-                              success_rate=res.success_rate, optimality_gap=res.gap if res.gap else float("nan"),
-                              n_episodes=res.episodes, q_values=with_q.astype(np.float32),
-                              evaluator=self.component, persons=self.persons, held_out=self.held_out,
-                              variants=self.variants)
+        msg = res.message(with_q, evaluator=self.component, persons=self.persons, held_out=self.held_out,
+                          variants=self.variants)
         self.keep_if_best(res)  # before the result goes out: whoever sees it finds the weights already kept
         self.pub_eval.put(msg.encode())
         self.pub_stats.put(wire.Stats(component=self.component, values={

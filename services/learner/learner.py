@@ -3,8 +3,9 @@
 One loop, never blocked by training for long (one update is milliseconds), so ingest keeps pace and no
 Zenoh BLOCK put ever waits near its 5 s limit:
 
-  drain the inbox -> replay;  while the replay ratio allows: sample, update;  every K updates publish the
-  weights;  every N updates and every S seconds checkpoint (tensor copies here, the write on a thread), and
+  drain the inbox -> the door (door.py: values the MDP allows, a quota per source key) -> replay;  while
+  the replay ratio allows: sample, update;  every K updates publish the weights (finite ones only);
+  every N updates and every S seconds checkpoint (tensor copies here, the write on a thread), and
   on SIGTERM;  every stats_every_s publish Stats (with the ingest credit);  every --progress-every a log line.
 
 A restarted learner resumes from run_dir/checkpoint (weights, target, optimiser, counters, RNGs; not the
@@ -49,6 +50,7 @@ from facefind_common.rl.dqn import (
 from facefind_common.rl.replay_memory import Segment, SegmentError
 from facefind_common.transport import bus, wire
 from facefind_common.utils.progress import ProgressLine, add_progress_flag
+from services.learner.door import Door, DoorConfig, priority_bound, source_of, value_problem
 
 
 @dataclass
@@ -65,9 +67,11 @@ class LearnerConfig:
     stats_every_s: float = 0.25  # also the actors' throttle signal
     weights_dtype: str = "float32"
     max_updates: int | None = None
+    init: str | None = None  # --init: start from these weights (pretrained:NAME, run, file); not on resume
     inbox_capacity: int = 4096  # segments; ~20 transitions each
     device: str = "cpu"  # torch device of the networks and the update (cpu, cuda, mps)
     dqn: DQNConfig = field(default_factory=DQNConfig)
+    door: DoorConfig = field(default_factory=DoorConfig)  # value checks and per-source quota (door.py)
 
 
 class Learner:
@@ -86,10 +90,19 @@ class Learner:
             self.counters.update(ckpt.load(ckpt_dir, self.dqn, cfg.dqn.to_dict(), DQNConfig.RESUME_MUTABLE, self.rng))
             self.counters["incarnation"] = int(self.counters.get("incarnation", 0)) + 1
             print(f"learner: resumed {ckpt_dir} at update {self.dqn.updates}", flush=True)
+        elif cfg.init:  # fine-tuning: online and target start from the given weights (fp16 ones are cast)
+            from facefind_common.rl.checkpoint import online_weights
+            from facefind_common.rl.pretrained import resolve_weights
+
+            self.dqn.online.load_state_dict(online_weights(resolve_weights(cfg.init))[0])
+            self.dqn.target.load_state_dict(self.dqn.online.state_dict())
+            print(f"learner: starts from {cfg.init}", flush=True)
         self.run_id = f"{_run_name(cfg.run_dir)}.{self.counters['incarnation']}"
         self.counter = wire.DecodeCounter()
+        self.door = Door(cfg.door)
+        self.max_priority = priority_bound(cfg.dqn.gamma)
         self.inbox = bus.Inbox(session, bus.transitions_key(cfg.rig), capacity=cfg.inbox_capacity,
-                               expect=wire.Transitions, counter=self.counter)
+                               expect=wire.Transitions, counter=self.counter, admit=self.door.admits_key)
         self.episodes_inbox = bus.Inbox(session, bus.episodes_key(cfg.rig), capacity=1024,
                                         expect=wire.EpisodeStats, counter=self.counter)
         self.control = [bus.Inbox(session, key, capacity=16, expect=wire.Control, counter=self.counter)
@@ -107,7 +120,10 @@ class Learner:
         self._progress_from = (time.monotonic(), self.dqn.updates)
         self.inserted = 0  # this incarnation
         self.updates_here = 0
-        self.refused: dict[str, int] = {}
+        self.refused = self.door.totals  # reason -> segments refused (stats: refused/<reason>)
+        # Guards against non-finite values (counted): checkpoint_refused, weights_unpublished, weights_restored
+        self.guard: dict[str, int] = {}
+        self.last_good: dict[str, torch.Tensor] | None = None  # the online weights last published
         self.staleness: list[int] = []
         self.last: dict = {}
         self.recent_success: list[float] = []
@@ -116,32 +132,55 @@ class Learner:
         print(f"learner: {'joined' if event.joined else 'LEFT'}: {event.component}", flush=True)
 
     # -- ingest ------------------------------------------------------------------------------------------------
-    def ingest(self, msg: wire.Transitions) -> None:
-        if msg.rig != self.cfg.rig or msg.n_actions != self.cfg.dqn.n_actions:
-            reason = "wrong_rig" if msg.rig != self.cfg.rig else "wrong_action_space"
-            self.refused[reason] = self.refused.get(reason, 0) + 1
-            return
-        try:
-            self.replay.add_segment(Segment(msg.frames, msg.actions, msg.rewards, msg.terminated, msg.truncated,
-                                            msg.weights_version, msg.priorities))
-        except SegmentError:
-            self.refused["bad_segment"] = self.refused.get("bad_segment", 0) + 1
-            return
+    def ingest(self, msg: wire.Transitions, source: str | None = None) -> bool:
+        """Through the door (door.py) into the replay; False if refused (counted per reason and `source`, the
+        key's last chunk; the message's own actor id when called without one)."""
+        source = msg.actor if source is None else source
+        reason = ("wrong_rig" if msg.rig != self.cfg.rig else
+                  "wrong_action_space" if msg.n_actions != self.cfg.dqn.n_actions else
+                  value_problem(msg, self.cfg.dqn.n_actions, self.max_priority, self.cfg.door.max_segment_steps))
+        if reason is None and self.inserted + msg.n_steps > self.credit_limit():
+            reason = "not_wanted"  # more than the learner can use: only a flood gets here (door.py)
+        if reason is None:
+            reason = self.door.take(source, msg.n_steps)  # over_quota, over_total
+        if reason is None:
+            try:
+                self.replay.add_segment(Segment(msg.frames, msg.actions, msg.rewards, msg.terminated,
+                                                msg.truncated, msg.weights_version, msg.priorities))
+            except (SegmentError, ValueError):
+                reason = "bad_segment"
+        if reason is not None:
+            self.door.refuse(source, reason)
+            return False
+        self.door.admit(source, msg.n_steps)
         self.inserted += msg.n_steps
+        self.door.credit_open = self.inserted < self.credit_limit()
         self.counters["env_steps"] += msg.n_steps
         acted = msg.weights_version[msg.weights_version >= 0]
         if acted.size:
             self.staleness.append(int(self.dqn.updates - acted.mean()))
+        return True
+
+    def credit_limit(self) -> float:
+        """The most transitions this incarnation admits now: wanted_transitions plus the door's margin."""
+        margin = self.cfg.door.credit_margin
+        return float("inf") if margin is None else self.wanted_transitions() + margin
 
     def drain(self, timeout: float) -> int:
+        self.door.credit_open = self.inserted < self.credit_limit()  # updates since the last drain add credit
         n = 0
-        first = self.inbox.get(timeout)
-        while first is not None:
-            self.ingest(first)
+        item = self.inbox.get_raw(timeout)
+        while item is not None:
+            key, payload = item
+            msg = self.counter.decode(payload, expect=wire.Transitions)
+            if msg is None:  # the reason is in the wire counters; here, who sent it
+                self.door.refuse(source_of(key), "malformed")
+            else:
+                self.ingest(msg, source_of(key))
             n += 1
             if n >= 256:
                 break
-            first = self.inbox.get(0)
+            item = self.inbox.get_raw(0)
         for ep in self.episodes_inbox.drain():
             self.counters["episodes"] += 1
             self.recent_success = (self.recent_success + [float(ep.success)])[-100:]
@@ -172,32 +211,57 @@ class Learner:
     def update(self) -> None:
         cfg = self.cfg.dqn
         batch = self.replay.sample(cfg.batch_size, self.rng, beta=priority_beta(self.counters["env_steps"], cfg))
-        self.last = self.dqn.update(batch)
+        out = self.dqn.update(batch)
+        self.updates_here += 1  # the replay ratio's budget is spent either way
+        if "skipped" in out:  # non-finite loss or gradient: nothing applied (counted in dqn.skipped)
+            return
+        self.last = out
         if cfg.prioritized:
             self.replay.update_priorities(batch.indices, self.last["td_abs"], batch.stamps)
-        self.updates_here += 1
         if self.dqn.updates % self.cfg.publish_every == 0:
             self.publish_weights()
         if self.dqn.updates % self.cfg.checkpoint_every == 0:
             self.checkpoint()
 
     def publish_weights(self) -> None:
+        # Only finite weights go out. Non-finite ones (skipped updates should leave none) are replaced by the
+        # last published, with a fresh optimiser state, and nothing is published this time.
+        state = self.dqn.online.state_dict()
+        if ckpt.nonfinite(state):
+            self._count_guard("weights_unpublished")
+            if self.last_good is not None:
+                self.dqn.online.load_state_dict(self.last_good)
+                self.dqn.target.load_state_dict(self.last_good)
+                self.dqn.optimizer.state.clear()
+                self._count_guard("weights_restored")
+            print("learner: non-finite weights not published"
+                  + (" (restored the last published)" if self.last_good is not None else ""), flush=True)
+            return
         # The actors' epsilon, as facefind train's: linear in the env steps taken in (all actors, all incarnations).
         eps = linear_epsilon(self.counters["env_steps"], self.cfg.dqn)
         self.weights_pub.publish(wire.Weights.from_state_dict(
-            self.dqn.online.state_dict(), version=self.dqn.updates, run=self.run_id, dtype=self.cfg.weights_dtype,
-            epsilon=eps))
+            state, version=self.dqn.updates, run=self.run_id, dtype=self.cfg.weights_dtype, epsilon=eps))
         self.published_version = self.dqn.updates
+        self.last_good = {k: v.detach().clone() for k, v in state.items()}
+
+    def _count_guard(self, what: str) -> None:
+        self.guard[what] = self.guard.get(what, 0) + 1
 
     def save(self) -> None:
         """A checkpoint now, on this thread (on stop and on request)."""
         self.writer.wait()
-        ckpt.save(self.cfg.run_dir / "checkpoint", self.dqn, self.cfg.dqn.to_dict(), self.counters, self.rng)
+        try:
+            ckpt.save(self.cfg.run_dir / "checkpoint", self.dqn, self.cfg.dqn.to_dict(), self.counters, self.rng)
+        except ckpt.NonFiniteCheckpoint as e:
+            self._count_guard("checkpoint_refused")
+            print(f"learner: {e}", flush=True)
         self.last_checkpoint = (time.monotonic(), self.dqn.updates)
 
     def checkpoint(self) -> None:
         """A checkpoint written in the background: the loop pays for copying the tensors only (a few ms)."""
         if self.writer.error is not None:
+            if isinstance(self.writer.error, ckpt.NonFiniteCheckpoint):
+                self._count_guard("checkpoint_refused")
             print(f"learner: checkpoint write failed: {self.writer.error}", flush=True)
             self.writer.error = None
         if self.writer.submit(*ckpt.snapshot(self.dqn, self.cfg.dqn.to_dict(), self.counters, self.rng)):
@@ -212,7 +276,8 @@ class Learner:
                            loss=float(self.last.get("loss", float("nan"))),
                            mean_q=float(self.last.get("mean_q", float("nan"))),
                            epsilon=linear_epsilon(self.counters["env_steps"], self.cfg.dqn),
-                           weights=self.published_version, actors=values.get("actors_live", 0))
+                           weights=self.published_version, actors=values.get("actors_live", 0),
+                           refused=sum(self.door.totals.values()))
         self._progress_from = (now, self.dqn.updates)
 
     def stats(self, dt: float, ingested: int, updates: int) -> dict:
@@ -228,8 +293,11 @@ class Learner:
             "loss": self.last.get("loss", float("nan")), "mean_q": self.last.get("mean_q", float("nan")),
             "actor_success_100": float(np.mean(self.recent_success)) if self.recent_success else float("nan"),
             "actors_live": len(live), "actors": ",".join(live)[:200], "run": self.run_id,
-            **self.counter.snapshot(), **{f"refused/{k}": v for k, v in self.refused.items()},
+            **self.counter.snapshot(), **{f"skipped/{k}": v for k, v in self.dqn.skipped.items()},
+            **{f"guard/{k}": v for k, v in self.guard.items()},
+            **{f"weights_latest/{k}": v for k, v in self.weights_pub.latest_counts.items()},
         }
+        values.update(self.door.stats(wire.MAX_SCALARS - len(values)))  # refused/<reason>, source/<id>/...
         self.staleness.clear()
         return values
 
@@ -248,7 +316,12 @@ class Learner:
             now = time.monotonic()
             if now - last_stats >= self.cfg.stats_every_s:
                 values = self.stats(now - last_stats, self.inserted - ingested0, self.updates_here - updates0)
-                self.stats_pub.put(wire.Stats(component="learner", values=values).encode())
+                try:
+                    self.stats_pub.put(wire.Stats(component="learner", values=values).encode())
+                except wire.WireError as e:  # a figure that does not fit Stats: say so, learn on
+                    self._count_guard("stats_unsent")
+                    if self.guard["stats_unsent"] == 1:
+                        print(f"learner: stats not sent: {e}", flush=True)
                 last_stats, ingested0, updates0, self.stats_values = now, self.inserted, self.updates_here, values
             since, at = self.last_checkpoint
             if now - since >= self.cfg.checkpoint_every_s and self.dqn.updates > at:
@@ -286,6 +359,8 @@ def parse_args(argv=None) -> LearnerConfig:
     p.add_argument("--mode", choices=["client", "peer"], default=d.mode)
     p.add_argument("--replay-ratio", type=cliargs.number_in(0.0, open_low=True), default=None,
                    help="samples per inserted transition (default: batch_size / update_every, as facefind train)")
+    p.add_argument("--init", type=rl_args.weights, default=None, metavar="WEIGHTS",
+                   help="start from these weights (pretrained:ptz, a run folder or a checkpoint); ignored on resume")
     p.add_argument("--device", default=d.device, help="torch device: cpu (default), cuda, cuda:N or mps")
     p.add_argument("--publish-every", type=int, default=d.publish_every)
     p.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every, metavar="UPDATES",
@@ -295,6 +370,11 @@ def parse_args(argv=None) -> LearnerConfig:
     add_progress_flag(p)
     p.add_argument("--weights-dtype", choices=["float32", "float16"], default=d.weights_dtype)
     p.add_argument("--max-updates", type=cliargs.nonnegative_int, default=None)
+    p.add_argument("--source-rate", type=cliargs.number_in(0.0), default=d.door.source_rate,
+                   metavar="TRANSITIONS_PER_S",
+                   help=f"per source key: at most this many transitions per second on average, "
+                        f"{d.door.burst_s:g} s of it at once, all sources together {d.door.total_sources:g}x that; "
+                        f"the rest is dropped and counted (default {d.door.source_rate:g}; 0: no quota)")
     p.add_argument("--set", action="append", type=rl_args.dqn_override, metavar="KEY=VALUE",
                    help="override a DQNConfig field")
     a = p.parse_args(argv)
@@ -324,7 +404,8 @@ def parse_args(argv=None) -> LearnerConfig:
                          replay_ratio=ratio, publish_every=a.publish_every,
                          checkpoint_every=a.checkpoint_every, checkpoint_every_s=a.checkpoint_every_s,
                          progress_every=a.progress_every, weights_dtype=a.weights_dtype,
-                         max_updates=a.max_updates, device=a.device, dqn=dqn)
+                         max_updates=a.max_updates, device=a.device, dqn=dqn, init=a.init,
+                         door=DoorConfig(source_rate=a.source_rate))
 
 
 def main(argv=None) -> int:

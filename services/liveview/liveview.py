@@ -23,13 +23,19 @@ JSON), so one layout (docs/foxglove-layout.json) opens a recording too; `facefin
 Never slowing learning: the Zenoh callbacks only copy into bounded queues (full: the sample is dropped and
 counted); frames are paced per source (a newer segment replaces one not yet shown: dropped, never queued);
 nothing is encoded for a channel that no client subscribes to; and the SDK keeps at most `backlog` messages
-per client, dropping the oldest for a slow one. Its own figures go to its log (the operator role publishes
-nothing on the bus but control).
+per client, dropping the oldest for a slow one. Its own figures go to its log (its `viewer` role publishes
+nothing on the bus).
+
+Not trusting senders or browsers (docs/security.md): a source is named by its key (which the router's access
+control ties to the sender), not by the payload's actor field; a source silent for `idle_s` is forgotten, state
+and channels, and at most `max_sources` are shown; the front admits only pages of allowed origins and, with a
+token, only requests carrying it (access.py).
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import math
 import threading
@@ -39,16 +45,19 @@ from dataclasses import dataclass, field
 import foxglove
 import numpy as np
 import zenoh
-from foxglove.channels import CompressedImageChannel, ImageAnnotationsChannel
+from foxglove.channels import CameraCalibrationChannel, CompressedImageChannel, ImageAnnotationsChannel
+from foxglove.messages import CameraCalibration
 
 from facefind_common.recording.foxglove_mirror import (  # the frame's messages, shared with the recorder's mirrors
     JPEG_QUALITY,
+    SIDE,
     STEP_SCHEMA,
     STEP_SCHEMA_NAME,
     annotations,
     annotations_topic,
     centring_ratio,  # noqa: F401 - re-exported (tests/test_liveview.py)
     compressed_image,
+    frame_id,
     image_topic,
     plot_topic,
     plot_values,
@@ -65,6 +74,8 @@ from facefind_common.recording.mcaplog import (
 )
 from facefind_common.transport import bus, wire
 from facefind_common.utils.progress import DEFAULT_EVERY_S, ProgressLine
+from services.liveview.access import DEFAULT_ORIGINS, AccessPolicy, forbidden, normalise_origin, read_token
+from services.liveview.compat import CompatFront
 
 
 @dataclass(frozen=True)
@@ -81,10 +92,37 @@ class LiveViewConfig:
     inbox: int = 16  # transitions segments waiting for the main loop; past that dropped (counted)
     progress_every_s: float = DEFAULT_EVERY_S
     server_name: str = "facefind live view"
+    # Who may connect (access.py): web pages of these origins (default: served from this machine) and, with a
+    # token, only requests that carry it.
+    allow_origins: tuple[str, ...] = DEFAULT_ORIGINS
+    token: str | None = None
+    idle_s: float = 60.0  # a source (and a plot topic) silent this long is forgotten: its state and channels
+    max_sources: int = 64  # sources shown at once; segments of more are dropped (counted)
 
 
 # ---------------------------------------------------------------------------------------------------------
 # Topics: the recorder's mirror names (<key>/image, <key>/plot, <rig>/membership) plus the view's own
+
+
+def viewer_schema(schema: dict) -> dict:
+    """A JSON schema as Foxglove Studio 1.x reads one: it drops a channel whose schema has no top-level
+    `properties` ("Cannot convert undefined or null to object"), so a free-form one gets an empty list; the
+    messages are shown and plotted whole either way."""
+    return schema if "properties" in schema else {**schema, "properties": {}}
+
+
+def calibration_topic(rig: str, source: str) -> str:
+    return f"{bus.transitions_key(rig, source)}/calibration"
+
+
+def calibration(msg: wire.Transitions, i: int, ts) -> CameraCalibration:
+    """A pinhole model of frame i's SIDE x SIDE state in the image's own frame_id, which Image and 3D panels
+    need to place the picture (Foxglove's newer Image panel, Lichtblick). The focal length is nominal (f = SIDE,
+    about 53 degrees across): the bus carries no camera intrinsics."""
+    f, c = float(SIDE), SIDE / 2
+    return CameraCalibration(timestamp=ts, frame_id=frame_id(msg, i), width=SIDE, height=SIDE,
+                             distortion_model="plumb_bob", D=[0.0] * 5, K=[f, 0, c, 0, f, c, 0, 0, 1],
+                             R=[1, 0, 0, 0, 1, 0, 0, 0, 1], P=[f, 0, c, 0, 0, f, c, 0, 0, 0, 1, 0])
 
 
 def live_topic(rig: str) -> str:
@@ -125,11 +163,13 @@ class FramePacer:
     shown_frames: int = 0
     dropped_frames: int = 0
 
-    def offer(self, msg: wire.Transitions) -> None:
-        old = self.playing.get(msg.actor)
+    def offer(self, msg: wire.Transitions, source: str | None = None) -> None:
+        """`source`: the key's last chunk, which the router checked (the view passes it; default msg.actor)."""
+        source = msg.actor if source is None else source
+        old = self.playing.get(source)
         if old is not None:
             self.dropped_frames += max(0, old.end - old.next_frame)
-        self.playing[msg.actor] = _Playing(msg, 0, -math.inf if old is None else old.last_emit)
+        self.playing[source] = _Playing(msg, 0, -math.inf if old is None else old.last_emit)
 
     def due(self, now: float) -> list[tuple[str, wire.Transitions, int]]:
         out = []
@@ -215,6 +255,13 @@ class LiveView:
         self.pacer = FramePacer(cfg.max_fps)
         self._last_live = -math.inf
         self.channels: dict[str, object] = {}
+        self._used: dict[str, float] = {}  # topic -> when its channel was last used (idle ones are closed)
+        self._seen: dict[str, float] = {}  # source (key) -> when its last segment arrived
+        self._clock = time.monotonic()  # poll()'s time: channel use and eviction go by it
+        self._last_evict = -math.inf
+        self.evicted = 0  # sources and plot topics forgotten after idle_s
+        self.too_many_sources = 0  # segments of a source past max_sources, dropped
+        self.policy = AccessPolicy(cfg.allow_origins, cfg.token)
         self.logged = 0  # messages handed to the SDK
         self.skipped = 0  # frames not encoded: no client subscribed
         self.progress = ProgressLine("liveview", cfg.progress_every_s)
@@ -224,23 +271,36 @@ class LiveView:
             threading.Thread(target=self._fetch_weights, name="liveview-weights", daemon=True).start()
 
     def _start_server(self) -> foxglove.WebSocketServer:
-        """The WebSocket server on cfg.port, or on a free port when that one is taken (a second `facefind up`
-        on a shared machine): said in the log, never a crash loop of a service nobody needs for learning."""
+        """The SDK's WebSocket server on a free loopback port, behind the compatibility front (compat.py: it
+        also takes clients that offer only `foxglove.websocket.v1`) on cfg.host:cfg.port, or on a free port when
+        that one is taken (a second `facefind up` on a shared machine): said in the log, never a crash loop of a
+        service nobody needs for learning."""
         cfg = self.cfg
-        start = lambda port: foxglove.start_server(  # noqa: E731
-            name=cfg.server_name, host=cfg.host, port=port, context=self.context, message_backlog_size=cfg.backlog)
+        server = foxglove.start_server(name=cfg.server_name, host="127.0.0.1", port=0, context=self.context,
+                                       message_backlog_size=cfg.backlog)
         try:
-            return start(cfg.port)
-        except RuntimeError as e:
-            if cfg.port == 0 or "in use" not in str(e):
+            self.front = CompatFront(server.port, cfg.host, cfg.port, admit=self._admit).start()
+        except OSError as e:
+            if cfg.port == 0 or e.errno != errno.EADDRINUSE:
+                server.stop()
                 raise
-            server = start(0)
-            print(f"liveview: port {cfg.port} is taken ({e}); serving on port {server.port} instead", flush=True)
-            return server
+            self.front = CompatFront(server.port, cfg.host, 0, admit=self._admit).start()
+            print(f"liveview: port {cfg.port} is taken ({e}); serving on port {self.front.port} instead", flush=True)
+        return server
 
     @property
     def port(self) -> int:
-        return self.server.port
+        return self.front.port
+
+    def _admit(self, head: bytes) -> bytes | None:
+        """The front's check of each upgrade request (access.py): None, or the 403 that refuses it (logged)."""
+        reason = self.policy.refusal(head)
+        if reason is None:
+            return None
+        refused = self.front.forbidden + 1 if getattr(self, "front", None) else 1
+        if refused & (refused - 1) == 0:  # 1st, 2nd, 4th, ...: a page retrying in a loop must not flood the log
+            print(f"liveview: refused a connection: {reason} ({refused} refused so far)", flush=True)
+        return forbidden(reason)
 
     # -- Zenoh threads --------------------------------------------------------------------------------------
     def _on_member(self, event: bus.MemberEvent) -> None:
@@ -256,10 +316,26 @@ class LiveView:
         ch = self.channels.get(topic)
         if ch is None:
             ch = self.channels[topic] = make(topic)
+        self._used[topic] = self._clock
         return ch
 
+    def _evict(self, now: float) -> None:
+        """Forgets sources silent for idle_s (their segment and channels) and closes channels unused as long
+        (plots of components gone): an actor id used once costs nothing after a minute."""
+        idle = self.cfg.idle_s
+        for source in [s for s, t in self._seen.items() if now - t >= idle]:
+            del self._seen[source]
+            self.pacer.playing.pop(source, None)
+            self.evicted += 1
+        keep = {live_topic(self.cfg.rig), bus.membership_topic(self.cfg.rig)}
+        for topic in [t for t, used in self._used.items() if now - used >= idle and t not in keep]:
+            del self._used[topic]
+            channel = self.channels.pop(topic, None)
+            if channel is not None:
+                channel.close()
+
     def _json_channel(self, topic: str, name: str, schema: dict) -> foxglove.Channel:
-        data = json.dumps(schema, sort_keys=True, separators=(",", ":")).encode()
+        data = json.dumps(viewer_schema(schema), sort_keys=True, separators=(",", ":")).encode()
         return self._channel(topic, lambda t: foxglove.Channel(
             t, schema=foxglove.Schema(name=name, encoding="jsonschema", data=data), message_encoding="json",
             context=self.context))
@@ -271,6 +347,7 @@ class LiveView:
     def poll(self, now: float | None = None) -> None:
         """One round: weights, scalars, membership, new segments, due frames."""
         now = time.monotonic() if now is None else now
+        self._clock = now
         if self._weights_sub is not None:
             sample = self._weights_sub.try_recv()
             if sample is not None:
@@ -279,8 +356,19 @@ class LiveView:
             while (item := inbox.get_raw(0)) is not None:
                 self._scalars(*item)
         self._membership(now)
-        for msg in self.transitions.drain():
-            self.pacer.offer(msg)
+        while (item := self.transitions.get_raw(0)) is not None:
+            key, payload = item
+            source = key.rsplit("/", 1)[-1]  # the key the router checked, not the payload's actor field
+            if source not in self._seen and len(self._seen) >= self.cfg.max_sources:
+                self.too_many_sources += 1
+                continue
+            msg = self.counter.decode(payload, expect=wire.Transitions)
+            if msg is not None:
+                self._seen[source] = now
+                self.pacer.offer(msg, source)
+        if now - self._last_evict >= 1.0:
+            self._last_evict = now
+            self._evict(now)
         for source, msg, i in self.pacer.due(now):
             self._frame(source, msg, i)
 
@@ -319,7 +407,9 @@ class LiveView:
         notes = self._channel(annotations_topic(rig, source),
                               lambda t: ImageAnnotationsChannel(t, context=self.context))
         step = self._json_channel(step_topic(rig, source), STEP_SCHEMA_NAME, STEP_SCHEMA)
-        if not (image.has_sinks() or notes.has_sinks() or step.has_sinks()):
+        calib = self._channel(calibration_topic(rig, source),
+                              lambda t: CameraCalibrationChannel(t, context=self.context))
+        if not (image.has_sinks() or notes.has_sinks() or step.has_sinks() or calib.has_sinks()):
             self.skipped += 1
             return
         now_ns = time.time_ns()
@@ -330,6 +420,9 @@ class LiveView:
             self.logged += 1
         if notes.has_sinks():
             notes.log(annotations(rig, msg, i, ts), log_time=now_ns)
+            self.logged += 1
+        if calib.has_sinks():  # with every frame: a viewer that connects later has it with its first picture
+            calib.log(calibration(msg, i, ts), log_time=now_ns)
             self.logged += 1
         if step.has_sinks():
             q, version = None, None
@@ -342,7 +435,9 @@ class LiveView:
     def figures(self) -> dict:
         return {"channels": len(self.channels), "shown": self.pacer.shown_frames,
                 "dropped_frames": self.pacer.dropped_frames, "logged": self.logged, "skipped": self.skipped,
-                "q_version": self.qview.version if self.qview else "-", **self.counter.snapshot()}
+                "q_version": self.qview.version if self.qview else "-", "evicted": self.evicted,
+                "too_many_sources": self.too_many_sources, "forbidden": self.front.forbidden,
+                **self.counter.snapshot()}
 
     def run(self, stop: threading.Event, tick_s: float = 0.02) -> None:
         while not stop.wait(tick_s):
@@ -353,6 +448,7 @@ class LiveView:
                                    q_version=f["q_version"], accepted=f["wire/accepted"])
 
     def close(self) -> None:
+        self.front.stop()
         self.server.stop()
         self.transitions.close()
         for inbox in self.scalars:
@@ -377,10 +473,18 @@ def parse_args(argv: list[str] | None = None) -> LiveViewConfig:
     p.add_argument("--max-fps", type=cliargs.number_in(0.0, 60.0, open_low=True), default=d.max_fps,
                    help=f"frames per second per camera, at most (default {d.max_fps:g})")
     p.add_argument("--no-q-values", action="store_true", help="do not run the network on the frames shown")
+    p.add_argument("--allow-origin", action="append", type=cliargs.arg_type(normalise_origin), default=[],
+                   metavar="ORIGIN", help="also admit web pages of ORIGIN (repeatable; e.g. https://app.foxglove.dev; "
+                                          "'*': any; default: pages served from this machine only)")
+    p.add_argument("--token-file", type=cliargs.arg_type(read_token), default=None, metavar="FILE",
+                   help="require the token on the file's first line (ws://HOST:PORT/?token=...)")
+    p.add_argument("--idle-s", type=cliargs.number_in(1.0, 86400.0), default=d.idle_s,
+                   help=f"forget a source silent this long, seconds (default {d.idle_s:g})")
     add_progress_flag(p)
     a = p.parse_args(argv)
     return LiveViewConfig(rig=a.rig, connect=tuple(a.connect or d.connect), host=a.host, port=a.port,
-                          max_fps=a.max_fps, q_values=not a.no_q_values, progress_every_s=a.progress_every)
+                          max_fps=a.max_fps, q_values=not a.no_q_values, progress_every_s=a.progress_every,
+                          allow_origins=(*d.allow_origins, *a.allow_origin), token=a.token_file, idle_s=a.idle_s)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -393,7 +497,7 @@ def main(argv: list[str] | None = None) -> int:
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: stop.set())
     try:
-        session = bus.open_session("client", connect=cfg.connect, role="operator")
+        session = bus.open_session("client", connect=cfg.connect, role="viewer")  # read-only (auth.PERMISSIONS)
     except zenoh.ZError as e:
         print(f"liveview: cannot open a Zenoh session ({list(cfg.connect)}): {e}", file=sys.stderr)
         return 1

@@ -14,7 +14,14 @@ message encoding msgpack, payloads byte-for-byte, one schema per wire type (wire
 time, publish time = the message's "ts". The writer flushes every `flush_s` (a SIGKILL loses at most that),
 rotates by size and age, and finishes the file on SIGTERM/SIGINT. A recorder restarted on the same `--out`
 takes the newest prefix there and goes on numbering (the cut file is kept as it is, never overwritten).
-`--max-total-mb` deletes the oldest finished files of the prefix, never the open one (counted, logged).
+`--max-total-mb` (default 2048; 0: off) deletes the oldest finished files of the prefix, never the open one
+(counted, logged).
+
+A sender cannot flood it (facefind_common/recording/budget.py): every key may add `--key-rate-mb-s` (1 MB/s,
+bursts of `--key-burst-mb` 32 MB) and all keys together `--total-rate-mb-s` (8 MB/s); past that a message is
+dropped before it is copied and counted on its key (`rate/dropped`, and in the file's drops records). Control,
+eval and the weights key are not charged, and when the writer's backlog fills, the Foxglove mirrors go first,
+control, eval, membership and weights headers last.
 
 Weights (WeightsSlimmer, its own thread: decoding and hashing megabytes never runs on the Zenoh thread): every
 message on `facefind/<rig>/weights` leaves its header (version, run, arch, dtype, epsilon, SHA-256 of the
@@ -55,8 +62,9 @@ from pathlib import Path
 
 import zenoh
 
+from facefind_common.recording.budget import ByteRates, RateConfig, is_charged
 from facefind_common.recording.mcaplog import STEP_SCHEMA_NAME, WEIGHTS_HEADER_SCHEMA_NAME, McapLogConfig, McapLogWriter
-from facefind_common.transport import bus, wire
+from facefind_common.transport import bus, keys, wire
 from facefind_common.utils.progress import DEFAULT_EVERY_S, ProgressLine, add_progress_flag
 
 MIRRORED_KINDS = ("transitions", "stats", "episodes", "eval")
@@ -68,6 +76,7 @@ FIRST_FRAME_GAP_NS = 50_000_000  # no previous segment on this key: assume 20 st
 # camera frame; quality 80 stays within 1 grey level (PSNR 54 dB) of the frame, which the msgpack channel
 # keeps exactly anyway (docs/recording.md).
 MB = 1 << 20
+DEFAULT_MAX_TOTAL_MB = 2048.0
 
 
 @dataclass(frozen=True)
@@ -91,12 +100,18 @@ class RecorderConfig:
     # Full weights at most this often per key (None: every one). 120, not 60: at 3.2 MB a message (zstd) one a
     # minute is 194 MB/h, two thirds of the 300 MB/h budget of the default run (docs/recording.md).
     weights_every_s: float | None = 120.0
-    max_total_mb: float | None = None  # retention budget of the prefix's files (None: keep everything)
+    # Retention budget of the prefix's files (None: keep everything). 2048 MB: about 7 hours of the default run
+    # (docs/recording.md), and a flood can never fill the disk.
+    max_total_mb: float | None = DEFAULT_MAX_TOTAL_MB
+    # Byte rates (facefind_common/recording/budget.py): per key and in all, past them dropped and counted.
+    key_rate_mb_s: float | None = 1.0
+    key_burst_mb: float = 32.0  # > a 1000-step segment (7 MB) and an actor's start-up flush; < a 50 MB blob
+    total_rate_mb_s: float | None = 8.0
     progress_every_s: float = DEFAULT_EVERY_S
 
     @property
     def key(self) -> str:
-        return f"{bus.ROOT}/{self.rig}/**" if self.rig else f"{bus.ROOT}/**"
+        return keys.everything(self.rig)
 
     @property
     def presence_rigs(self) -> tuple[str, ...]:
@@ -161,7 +176,7 @@ class MirrorWorker:
             self._mirror_frames(key, msg, recv_ns)
             return
         values = self.fox.plot_values(msg)
-        if values is not None and self.writer.write_stats(f"{key}/plot", values, recv_ns=recv_ns):
+        if values is not None and self.writer.write_stats(self.fox.plot_topic(key), values, recv_ns=recv_ns):
             self.mirrored += 1
 
     def _mirror_frames(self, key: str, msg: wire.Transitions, recv_ns: int) -> None:
@@ -169,6 +184,7 @@ class MirrorWorker:
         `/step`: for facefind/<rig>/transitions/<src> exactly the live view's topics."""
         fox = self.fox
         rig = key.split("/")[1]
+        image_topic, annotations_topic, step_topic = fox.frame_topics(key)
         n = len(msg.frames)
         previous = self._last_recv.get(key)
         self._last_recv[key] = recv_ns
@@ -178,11 +194,11 @@ class MirrorWorker:
             at = recv_ns + i * gap  # the frame's place in playback (header stamp and log time alike)
             ts = fox.timestamp(at)  # the image and its annotations share it (the image panel pairs them by it)
             written = (
-                self.writer.write_protobuf(f"{key}/image", fox.compressed_image(msg, i, ts)
+                self.writer.write_protobuf(image_topic, fox.compressed_image(msg, i, ts)
                                            .encode(), *self.image_schema, publish_ns=msg.ts, recv_ns=at),
-                self.writer.write_protobuf(f"{key}/annotations", fox.annotations(rig, msg, i, ts).encode(),
+                self.writer.write_protobuf(annotations_topic, fox.annotations(rig, msg, i, ts).encode(),
                                            *self.annotations_schema, publish_ns=msg.ts, recv_ns=at),
-                self.writer.write_json(f"{key}/step", json.dumps(fox.step_record(rig, msg, i, None, None)).encode(),
+                self.writer.write_json(step_topic, json.dumps(fox.step_record(rig, msg, i, None, None)).encode(),
                                        STEP_SCHEMA_NAME, publish_ns=msg.ts, recv_ns=at),
             )
             self.mirrored += sum(written)
@@ -203,11 +219,6 @@ def weights_header(msg: wire.Weights, payload_bytes: int, tensors_recorded: bool
         "ts": msg.ts, "sha256": hashlib.sha256(msg.tensors).hexdigest(), "tensor_bytes": len(msg.tensors),
         "payload_bytes": payload_bytes, "tensors_recorded": tensors_recorded,
     }, separators=(",", ":")).encode()
-
-
-def is_weights_key(key: str) -> bool:
-    parts = key.split("/")
-    return len(parts) == 3 and parts[0] == bus.ROOT and parts[2] == "weights"
 
 
 class WeightsSlimmer:
@@ -258,7 +269,7 @@ class WeightsSlimmer:
                 self._last_full[key] = recv_ns
                 self.full += 1
         header = weights_header(msg, len(payload), keep)
-        if self.writer.write_json(f"{key}/header", header, WEIGHTS_HEADER_SCHEMA_NAME, publish_ns=msg.ts,
+        if self.writer.write_json(keys.weights_header_topic(key), header, WEIGHTS_HEADER_SCHEMA_NAME, publish_ns=msg.ts,
                                   recv_ns=recv_ns):
             self.headers += 1
 
@@ -301,6 +312,10 @@ class Recorder:
         self.first_index = self.writer.next_index  # the number of this incarnation's first file
         self.mirror = MirrorWorker(self.writer, cfg.mirror_every, cfg.mirror_queue) if cfg.mirrors else None
         self.weights = WeightsSlimmer(self.writer, cfg.weights_every_s)
+        self.rates = ByteRates(RateConfig(
+            key_rate=None if cfg.key_rate_mb_s is None else cfg.key_rate_mb_s * MB, key_burst=cfg.key_burst_mb * MB,
+            total_rate=None if cfg.total_rate_mb_s is None else cfg.total_rate_mb_s * MB,
+            total_burst=max(64.0, 8 * (cfg.total_rate_mb_s or 0)) * MB))
         self.progress = ProgressLine("recorder", cfg.progress_every_s)
         self._reported_deletions = 0
         self.own_stats_keys = {bus.stats_key(rig, cfg.component) for rig in cfg.presence_rigs}
@@ -326,8 +341,11 @@ class Recorder:
                 self.ignored += 1
             return
         key = str(sample.key_expr)
+        if is_charged(key) and not self.rates.admit(key, len(sample.payload), time.monotonic()):
+            self.writer.note_drop(key)  # over its byte rate: not even copied (counted per key, in the file too)
+            return
         payload = sample.payload.to_bytes()
-        if is_weights_key(key):
+        if keys.is_weights_key(key):
             self.weights.offer(key, payload, recv_ns)  # header always, tensors throttled (its own thread)
         else:
             self.writer.write(key, payload, recv_ns)
@@ -370,6 +388,7 @@ class Recorder:
             "unknown": w["unknown"], "writer_cpu_s": w["writer_cpu_s"],
             "file": paths[-1].name[-200:] if paths else "",
             "mb_written": w["bytes"] / MB, "deleted_files": w["deleted_files"], "deleted_mb": w["deleted_bytes"] / MB,
+            "rate/dropped": self.rates.refused, "rate/dropped_mb": self.rates.refused_bytes / MB,
             "weights/offered": self.weights.offered, "weights/full": self.weights.full,
             "weights/headers": self.weights.headers, "weights/dropped": self.weights.dropped,
             "weights/invalid": self.weights.invalid, "weights/backlog": self.weights.backlog(),
@@ -475,9 +494,18 @@ def parse_args(argv: list[str] | None = None) -> RecorderConfig:
     p.add_argument("--weights-every", type=_weights_every, default=d.weights_every_s, metavar="SECONDS|all",
                    help=f"record a weights message's tensors at most this often (default {d.weights_every_s:g}; "
                         "'all' or 0: every one); every message's header is recorded either way")
-    p.add_argument("--max-total-mb", type=_positive_or_none, default=None,
+    p.add_argument("--max-total-mb", type=_positive_or_none, default=d.max_total_mb,
                    help="retention: delete the oldest finished files past this total (never the open one; "
-                        "default: keep everything)")
+                        f"default {d.max_total_mb:g}; 0: keep everything)")
+    p.add_argument("--key-rate-mb-s", type=_positive_or_none, default=d.key_rate_mb_s,
+                   help=f"bytes a key may add per second, MB (default {d.key_rate_mb_s:g}; 0: no bound); past it "
+                        "messages are dropped and counted")
+    p.add_argument("--key-burst-mb", type=cliargs.number_in(0.001, 1024.0, what="a size in MB"),
+                   default=d.key_burst_mb, help=f"a key's burst, MB: a larger message is always dropped (default "
+                                                f"{d.key_burst_mb:g})")
+    p.add_argument("--total-rate-mb-s", type=_positive_or_none, default=d.total_rate_mb_s,
+                   help=f"the same over all keys (default {d.total_rate_mb_s:g}; 0: no bound); control, eval, "
+                        "membership and weights are never charged")
     add_progress_flag(p)
     a = p.parse_args(argv)
     if a.flush_s <= 0 or a.stats_s <= 0:
@@ -503,6 +531,7 @@ def parse_args(argv: list[str] | None = None) -> RecorderConfig:
         prefix=a.prefix, mirrors=not a.no_mirrors, mirror_every=a.mirror_every, flush_s=a.flush_s,
         rotate_mb=rotate_mb, rotate_s=a.rotate_s, queue_messages=a.queue_messages, queue_mb=a.queue_mb,
         stats_s=a.stats_s, weights_every_s=a.weights_every, max_total_mb=a.max_total_mb,
+        key_rate_mb_s=a.key_rate_mb_s, key_burst_mb=a.key_burst_mb, total_rate_mb_s=a.total_rate_mb_s,
         progress_every_s=a.progress_every)
 
 

@@ -1,7 +1,8 @@
-"""The Zenoh router: `python -m services.router --listen tcp/127.0.0.1:7447 [-c router.json5]`.
+"""The Zenoh router: `python -m services.router --listen tcp/127.0.0.1:7447 [-c router.json5] [--connect PEER]`.
 
 Every other service connects to it; `facefind secrets init` writes the router.json5 that turns on
-authentication and access control (docs/security.md).
+authentication and access control (docs/security.md). `--connect` meshes it with routers on other machines
+(docs/multihost.md).
 """
 
 from __future__ import annotations
@@ -21,6 +22,8 @@ def main(argv: list[str] | None = None) -> None:
     router = parser
     router.add_argument("--listen", action="append", type=cliargs.endpoint, default=None,
                         help="endpoint to listen on (repeatable), default tcp/127.0.0.1:7447")
+    router.add_argument("--connect", action="append", type=cliargs.endpoint, default=[],
+                        help="a peer router to mesh with (repeatable), e.g. tls/host-a:7447; retried while unreachable")
     router.add_argument("--lease-ms", type=cliargs.positive_int, default=LEASE_MS)
     router.add_argument("-c", "--config", default=None, metavar="FILE",
                         help="zenohd-style json5 config, e.g. the router.json5 of `facefind secrets init` (auth, "
@@ -31,8 +34,9 @@ def main(argv: list[str] | None = None) -> None:
         router.error(f"argument --config: {args.config}: no such file "
                      "(facefind secrets init DIR writes DIR/router.json5)")
     auth = " with auth and access control from " + args.config if args.config else " without authentication"
-    run_router(listen, lease_ms=args.lease_ms, config_file=args.config,
-               on_ready=lambda: print(f"router listening on {listen}{auth}", flush=True))
+    peers = f", meshed with {args.connect}" if args.connect else ""
+    run_router(listen, lease_ms=args.lease_ms, config_file=args.config, connect=args.connect,
+               on_ready=lambda: print(f"router listening on {listen}{auth}{peers}", flush=True))
 
 
 if __name__ == "__main__":

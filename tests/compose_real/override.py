@@ -58,6 +58,8 @@ def host_network_override(compose: dict, ports: Ports, data_volume: str | None =
             out["healthcheck"] = {"test": [_rewrite(a, ports) for a in health["test"]]}
         if "ports" in service:
             out["ports"] = ResetList()
+        if "networks" in service:  # Compose refuses network_mode: host beside networks
+            out["networks"] = ResetList()
         services[name] = out
     override: dict = {"services": services}
     if data_volume:

@@ -201,6 +201,7 @@ def read_recording(mount: Path, figures: dict) -> None:
         reader = [node, str(ROOT / "tests" / "node" / "read_counts.mjs"), *([] if ours["finished"] else ["--stream"])]
         done = sh(*reader, str(f), timeout=120)
         theirs = json.loads(done.stdout)
+        theirs["counts"].pop(mcaplog.FRAMES_TOPIC, None)  # the frame store: ours returns the segments whole
         if theirs["counts"] != ours["counts"]:
             raise Failed(f"node and Python readers disagree on {f.name}: {theirs['counts']} vs {ours['counts']}")
         for k, v in theirs["counts"].items():
