@@ -12,7 +12,7 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q -e '.[dev]'
 	touch $(STAMP)
 
-.PHONY: venv up test lint bench compose-test
+.PHONY: venv up test lint bench compose-test multihost-test viewer-test
 venv: $(STAMP)
 
 up: $(STAMP)
@@ -51,3 +51,13 @@ compose-test: $(STAMP) $(NODE_READER) $(COMPOSE_STAMP)
 bench: $(STAMP)
 	$(PY) bench/replay_env.py
 	$(PY) bench/learner.py
+
+# Three hosts in network namespaces: meshed routers, mutual TLS, partitions, host restarts (docs/multihost.md).
+# Needs root for ip netns; elsewhere one "multihost-test: SKIPPED: ..." line and exit 0.
+multihost-test: $(STAMP)
+	$(PY) tests/multihost/run.py $(ARGS)
+
+# The live view in a real browser: Foxglove Studio 1.48 (npm, cached in ~/.cache/facefind-viewer) in Debian's
+# chromium, driven by Playwright (docs/liveview.md, "Tested in a browser"); one SKIPPED line where one is missing.
+viewer-test: $(STAMP)
+	$(PY) tests/viewer/run.py $(ARGS)

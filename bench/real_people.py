@@ -7,11 +7,13 @@
 
 Each photo is a plain photograph from a PyPI or Debian package (nothing is fetched from anywhere else; a
 Debian package that is not installed skips its photos with the `apt-get install` line to run). Its capture
-(envs.photo: the PtzRig's whole 26x46 grid, the photo centred straight ahead, the rest of the sphere in the
-photo's mean colour, or with --outside edge its nearest edge pixels) is made once into the cache folder
+(envs.photo: the PtzRig's whole 26x46 grid, the photo centred straight ahead, the rest of the sphere its
+nearest edge pixels, or with --outside fill its mean colour) is made once into the cache folder
 (data/ is not committed: several of these photos may not be redistributed). The field of view is set so
 that the photo's main face, the Haar box listed below, is 0.16 m wide at 3.0 m: real faces at the distance
 the sim rig's persons stand. The persons are boxes given by hand (HOG misses seated and half-length persons).
+Edge is the default because a flat field around a small photo is a cue the sim's plain rooms teach: the
+shipped policy centres the astronaut from 0.99 of the starts with fill and 0.10 with edge.
 Success is the project's detector's verdict: where it takes something else for the largest face (a shirt in
 basketball1), centring that counts too, as it would on a real camera.
 
@@ -130,7 +132,7 @@ def sources_table() -> str:
     return "\n".join(out)
 
 
-def capture_for(photo: RealPhoto, cache: Path, workers: int, outside: str = "fill") -> Path:
+def capture_for(photo: RealPhoto, cache: Path, workers: int, outside: str = "edge") -> Path:
     import cv2
 
     from facefind_common.envs.photo import PhotoCaptureSpec, PhotoSource, photo_capture, sha256_file
@@ -225,8 +227,8 @@ def main() -> int:
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--seed", type=int, default=1234)
     p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--outside", choices=["fill", "edge"], default="fill",
-                   help="what the camera sees past the photo: its mean colour (default) or its edge pixels")
+    p.add_argument("--outside", choices=["fill", "edge"], default="edge",
+                   help="what the camera sees past the photo: its edge pixels (default) or its mean colour")
     p.add_argument("--cache", type=Path, default=REPO / "data" / "real_people")
     p.add_argument("--png", type=Path, default=REPO / "docs" / "results" / "real_people.png")
     p.add_argument("--json", type=Path, default=None)

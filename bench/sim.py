@@ -1,6 +1,7 @@
 """Live-sim figures for facefind_common.sim.
 
     python bench/sim.py                 # frames/s per core: render, render+detect (arm 320x240, ptz 780x480)
+    python bench/sim.py --rigs ptz --randomise people,cutout=0   # the same for a randomised scene (one draw)
     python bench/sim.py --coverage      # per rig and person: % grid poses with a detection / a success
     python bench/sim.py --arm-visibility  # IK residual over the arm grid; poses where the arm enters its view
     python bench/sim.py --detector-options  # detect cost under other DetectorConfig values (for the 60 fps goal)
@@ -38,12 +39,18 @@ def single_core() -> None:
 # Speed
 
 
-def speed(rig_name: str, frames: int, person: int) -> None:
-    rig = make_rig(rig_name, person)
+def speed(rig_name: str, frames: int, person: int, randomise: str | None = None) -> None:
+    from facefind_common.sim.randomise import Randomisation, apply_image, scene_draw
+
+    cfg = Randomisation.parse(randomise)
+    draw = scene_draw(cfg, np.random.default_rng([0, person, 0]), np.random.default_rng([0, person])) \
+        if cfg.active else None
+    rig = make_rig(rig_name, person, draw=draw if draw is not None and cfg.changes_scene else None)
     det = FaceDetector()
     rng = np.random.default_rng(0)
     poses = [rig.grid.pose(tuple(int(rng.integers(n)) for n in rig.grid.shape)) for _ in range(frames)]
-    line = f"{rig_name} {rig.width}x{rig.height} person {person}, {frames} uniform grid poses:"
+    line = (f"{rig_name} {rig.width}x{rig.height} person {person}{', --randomise ' + randomise if draw else ''}, "
+            f"{frames} uniform grid poses:")
     if rig_name == "arm":
         t = time.perf_counter()
         for pose in poses:
@@ -57,10 +64,11 @@ def speed(rig_name: str, frames: int, person: int) -> None:
         c0 = time.process_time()
         t = time.perf_counter()
         frame = rig.render(pose)
+        rgb = frame.rgb if draw is None else apply_image(frame.rgb, draw, rng)  # the camera's side counts as render
         t_render.append(time.perf_counter() - t)
         c1 = time.process_time()
         t = time.perf_counter()
-        det.detect(frame.rgb)
+        det.detect(rgb)
         t_detect.append(time.perf_counter() - t)
         cpu_render += c1 - c0
         cpu_detect += time.process_time() - c1
@@ -297,6 +305,7 @@ def main() -> None:
     ap.add_argument("--arm-z", default="all", help="arm coverage: z indices to evaluate, e.g. 0,2,4 (default all)")
     ap.add_argument("--stride", type=int, default=1, help="arm visibility: every n-th grid pose")
     ap.add_argument("--frames", type=int, default=200)
+    ap.add_argument("--randomise", default=None, help="speed: one draw of facefind_common/sim/randomise.py")
     args = ap.parse_args()
     rigs = args.rigs.split(",")
     if args.coverage:
@@ -309,7 +318,7 @@ def main() -> None:
     else:
         single_core()
         for rig in rigs:
-            speed(rig, args.frames, person=1)
+            speed(rig, args.frames, person=1, randomise=args.randomise)
 
 
 if __name__ == "__main__":

@@ -11,6 +11,10 @@ from facefind_common.utils import cliargs
 
 
 def _capture(args) -> int:
+    if args.photo is not None:  # a real photo or panorama instead of the sim (envs/photo.py)
+        from facefind_common.envs.photo import run_capture
+
+        return run_capture(args)
     from facefind_common.envs.capture import CaptureSpec, capture, coverage_table, parse_persons
     from facefind_common.envs.dataset import load
 
@@ -135,6 +139,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="one draw per scene: lifelike persons, rooms, light, camera (facefind_common/sim/randomise.py;"
                         " 'people' = all of them)")
     c.add_argument("--seed", type=int, default=0, help="--randomise: the seed of every scene's draw")
+    from facefind_common.envs.photo import add_photo_arguments  # --photo, --panorama, --hfov, --person-box, ...
+
+    add_photo_arguments(c)
     c.set_defaults(func=_capture)
 
     o = sub.add_parser("oracle", help="BFS optimal steps from every start of a capture")
@@ -224,7 +231,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--env", choices=["replay", "sim"], default="replay", help="replay a capture or render live")
     t.add_argument("--dataset", type=rl_args.capture_file, default=None, action="append",
                    help="capture .mcap (default: captured on first use); repeat to train on several at once")
-    t.add_argument("--persons", type=cliargs.persons, default="0", help="training persons, e.g. 0-9")
+    t.add_argument("--persons", type=cliargs.persons, default=None,
+                   help="training persons, e.g. 0-9 (default: every person of --dataset, else 0)")
     t.add_argument("--eval-persons", type=cliargs.persons, default=None,
                    help="held-out persons to evaluate on, e.g. 10-14")
 

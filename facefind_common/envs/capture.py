@@ -53,6 +53,10 @@ class CaptureSpec:
         if self.randomise is None or not self.randomise.active:  # unrandomised captures keep their hash
             d.pop("randomise")
             d.pop("seed")
+        else:
+            from facefind_common.sim.randomise import PEOPLE_VERSION
+
+            d["people_version"] = PEOPLE_VERSION  # bumped whenever lifelike frames change
         d["scene_version"] = getattr(sim, "SCENE_VERSION", 1)  # a scene change invalidates old captures
         return d
 

@@ -99,6 +99,7 @@ STATS_SCHEMA: dict[str, Any] = {
     "title": STATS_SCHEMA_NAME,
     "description": "Scalar statistics; non-finite values are null",
     "type": "object",
+    "properties": {},  # Foxglove Studio 1.x drops a JSON channel whose schema has no properties
     "additionalProperties": {"anyOf": [{"type": "number"}, {"type": "null"}, {"$ref": "#"}]},
 }
 
@@ -107,6 +108,7 @@ EVENT_SCHEMA: dict[str, Any] = {
     "title": EVENT_SCHEMA_NAME,
     "description": "A discrete event, e.g. a Zenoh liveliness token appearing or going away",
     "type": "object",
+    "properties": {},
 }
 
 DROPS_SCHEMA_NAME = "facefind.RecorderDrops"
@@ -145,9 +147,9 @@ WEIGHTS_HEADER_SCHEMA: dict[str, Any] = {
                  "tensors_recorded"],
 }
 
-# One step of an actor or the bridge, beside its image mirror (facefind_common/tools/foxglove_mirror.step_record).
+# One step of an actor or the bridge, beside its image mirror (facefind_common/recording/foxglove_mirror.step_record).
 STEP_SCHEMA_NAME = "facefind.LiveStep"
-STEP_SCHEMA: dict[str, Any] = {"title": STEP_SCHEMA_NAME, "type": "object",
+STEP_SCHEMA: dict[str, Any] = {"title": STEP_SCHEMA_NAME, "type": "object", "properties": {},
                                "description": "one step of an actor or the bridge"}
 
 # Frame store (FrameStore, below): each distinct Transitions frame once per file, on FRAMES_TOPIC; the segment
@@ -1040,7 +1042,8 @@ def _drops_of(metadata: list[Metadata], last_record: bytes | None) -> dict[str, 
 
 
 def recover(src: str | os.PathLike[str], dst: str | os.PathLike[str]) -> int:
-    """Write a clean, finished copy of the recoverable part of `src` to `dst`; returns its message count."""
+    """Write a clean, finished copy of the recoverable part of `src` to `dst`; returns its message count
+    (as summarize() counts them: the frame store's records are not messages of their own)."""
     if Path(src).resolve() == Path(dst).resolve():
         raise ValueError("recover() needs a destination other than the source")
     scan = Scan(src, expand=False)  # the records as they are: a frame store stays one
@@ -1071,7 +1074,7 @@ def recover(src: str | os.PathLike[str], dst: str | os.PathLike[str]) -> int:
 
         for _schema, channel, m in scan:
             writer.add_message(register(channel), m.log_time, m.data, m.publish_time, m.sequence)
-            n += 1
+            n += channel.topic != FRAMES_TOPIC  # counted as summarize() counts: frames are part of their segments
         for md in scan.metadata:
             writer.add_metadata(md.name, dict(md.metadata))
         writer.add_metadata("facefind.recovered", {"source": str(src), "error": scan.error or ""})

@@ -188,7 +188,16 @@ def run(args) -> int:
         env_desc = saved["env"]
     else:
         cfg = DQNConfig(**overrides)
-        persons = parse_persons(args.persons)
+        # --dataset: a list (the command line's, repeatable) or one path
+        datasets = [str(d) for d in (args.dataset if isinstance(args.dataset, list | tuple) else [args.dataset])
+                    if d] if args.dataset else []
+        if args.persons is None and datasets:  # every person the captures hold (photo captures: their ids)
+            from facefind_common.envs.dataset import load_all
+
+            scenes = load_all(datasets).meta["scenes"]
+            persons = tuple(dict.fromkeys(int(s["person"]) for s in scenes))
+        else:
+            persons = parse_persons(args.persons or "0")
         from facefind_common.sim.persons import check_training_persons
 
         check_training_persons(persons)  # faces reserved for testing are never trained on
@@ -196,8 +205,7 @@ def run(args) -> int:
         env_desc = {"kind": args.env, "rig": args.rig, "persons": list(persons),
                     "eval_persons": list(eval_persons) if eval_persons else None,
                     # several --dataset: their scenes side by side (dataset.load_all)
-                    "dataset": ([str(d) for d in args.dataset] if len(args.dataset) > 1 else str(args.dataset[0]))
-                    if args.dataset else None,
+                    "dataset": (datasets if len(datasets) > 1 else datasets[0]) if datasets else None,
                     # the paper's PTZ protocol (4.2): train on some capture variants, test on another
                     "variants": _variants(getattr(args, "variants", None)),
                     "eval_variants": _variants(getattr(args, "eval_variant", None)),

@@ -17,7 +17,8 @@ import numpy as np
 import pybullet as p
 
 from facefind_common.sim import body, props, textures
-from facefind_common.sim.persons import FACE_SIZE, PARTS, face_image
+from facefind_common.sim.persons import FACE_SIZE, PARTS, Placement, face_image
+from facefind_common.sim.textures import cache_dir
 
 # Cut-out textures are this colour outside the person's mask; Scene.render turns such pixels into room.
 KEY = (255, 0, 255)
@@ -92,8 +93,6 @@ def add_surroundings(scene, draw, where) -> None:
         if spot is None:
             continue
         taken.append(spot)
-        from facefind_common.sim.scene import Placement
-
         spec = {**_DISTRACTOR_SPEC, "height": d["height"], "face": None}
         add_lifelike(scene, spec, d["look"], Placement(x=spot[0], y=spot[1], yaw=d["yaw"]), 32, parts=False,
                      face=False)
@@ -152,8 +151,6 @@ FACE_WIDTH_M = 0.15
 @lru_cache(maxsize=4)
 def cutout_rgba(source: str) -> np.ndarray:
     """(H, W, 4) uint8 photo with a GrabCut mask (from the source's box) as alpha, cached on disk."""
-    from facefind_common.sim.scene import cache_dir
-
     if source not in CUTOUT_SOURCES:
         raise ValueError(f"unknown cut-out source {source!r} (expected one of {sorted(CUTOUT_SOURCES)})")
     from skimage import data

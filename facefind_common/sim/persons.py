@@ -7,6 +7,8 @@ the same person. The geometry built from a spec lives in scene.py.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import cv2
 import numpy as np
 
@@ -134,3 +136,14 @@ def head_size(face: float = FACE_SIZE) -> dict[str, float]:
     """Head geometry (m), shared by every person: the face quad is big (cartoon proportions) so a camera
     ~3 m away sees it at >= 35 px, which the Haar cascade needs."""
     return {"face": face, "width": face * 1.18, "height": face * 1.32, "depth": face * 0.9}
+
+
+@dataclass(frozen=True)
+class Placement:
+    """Where and how a person stands in the world."""
+
+    x: float  # feet centre (m, world)
+    y: float
+    yaw: float = 0.0  # rad, 0 = facing the camera (-X)
+    head_pitch: float = 0.0  # rad, positive = looking down (towards a low camera)
+    arm_pose: int = 0  # 0: arms down, 1: one arm forward, one out

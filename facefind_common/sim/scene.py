@@ -15,14 +15,14 @@ import math
 import os
 import tempfile
 from dataclasses import dataclass
-from pathlib import Path
 
 import cv2
 import numpy as np
 import pybullet as p
 
-from facefind_common.sim.persons import PARTS, head_size, tinted_face
+from facefind_common.sim.persons import PARTS, Placement, head_size, tinted_face
 from facefind_common.sim.room import Backdrop, RoomConfig
+from facefind_common.sim.textures import cache_dir
 
 # A part counts as visible when it covers at least this fraction of the frame (76 px at 320x240).
 MIN_PART_FRACTION = 1e-3
@@ -52,35 +52,9 @@ class Light:
                 "diffuse": self.diffuse, "specular": self.specular}
 
 
-@dataclass(frozen=True)
-class Placement:
-    """Where and how a person stands in the world."""
-
-    x: float  # feet centre (m, world)
-    y: float
-    yaw: float = 0.0  # rad, 0 = facing the camera (-X)
-    head_pitch: float = 0.0  # rad, positive = looking down (towards a low camera)
-    arm_pose: int = 0  # 0: arms down, 1: one arm forward, one out
-
-
 # ---------------------------------------------------------------------------------------------------------
 # Textures: PNG files that p.loadTexture reads. Content-addressed names + atomic rename make them safe to
 # build from several processes at once (both writers produce the same bytes; os.replace is atomic).
-
-
-def cache_dir() -> Path:
-    root = os.environ.get("FACEFIND_CACHE") or os.path.join(
-        os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "facefind")
-    path = Path(root) / "textures"
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-        if os.access(path, os.W_OK):
-            return path
-    except OSError:
-        pass
-    path = Path(tempfile.gettempdir()) / f"facefind-textures-{os.getuid()}"
-    path.mkdir(parents=True, exist_ok=True)
-    return path
 
 
 def texture_file(name: str, rgb: np.ndarray) -> str:

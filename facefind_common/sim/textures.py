@@ -8,6 +8,9 @@ so the Haar detector has nothing to find on a shirt or a wall (PHOTOS lists what
 from __future__ import annotations
 
 import functools
+import os
+import tempfile
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -211,3 +214,18 @@ def floor_photo_texture(rng: np.random.Generator, size: tuple[int, int], length_
         field = cv2.resize(rng.random((cells, cells)).astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
         img = np.asarray(colour, np.float32) * (0.85 + 0.3 * field)[:, :, None]
     return cv2.GaussianBlur(np.ascontiguousarray(img, np.float32), (0, 0), ROOM_BLUR)
+
+
+def cache_dir() -> Path:
+    root = os.environ.get("FACEFIND_CACHE") or os.path.join(
+        os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "facefind")
+    path = Path(root) / "textures"
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        if os.access(path, os.W_OK):
+            return path
+    except OSError:
+        pass
+    path = Path(tempfile.gettempdir()) / f"facefind-textures-{os.getuid()}"
+    path.mkdir(parents=True, exist_ok=True)
+    return path

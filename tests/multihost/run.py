@@ -24,7 +24,8 @@ Faults, each followed by checks that learning goes on:
 3. every process on C SIGKILLed (the camera emulator and the bridge come back by themselves);
 4. host A "restarted": every process on A SIGKILLed at once; the learner resumes from its checkpoint.
 At the end: the recording on A is read back (every file, also the one the host restart cut), its membership
-events show the partition's gap, every recorded Transitions decodes, and the learner refused nothing.
+events show the partition's gap, every recorded Transitions decodes, and the learner refused nothing as
+invalid (its admission's refusals of valid segments it had no use for are reported, not failed).
 
 Figures go to OUT/summary.json (docs/multihost.md quotes them). Exit 0 when everything held, 1 when a check
 failed; `multihost-test: SKIPPED: reason` and exit 0 where namespaces cannot be made (not root, no ip netns).

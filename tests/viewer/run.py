@@ -35,7 +35,6 @@ import os
 import re
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import tarfile
@@ -45,6 +44,8 @@ import time
 import urllib.parse
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from facefind_common.utils.net import free_port
 
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parents[1]
@@ -421,12 +422,6 @@ def check_view(browser, base: str, query: str, name: str, panels: tuple[str, ...
 
 # ---------------------------------------------------------------------------------------------------------
 # 5. A running `facefind up` and its recording
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def wait_for(predicate, timeout_s: float, every_s: float = 0.5):
