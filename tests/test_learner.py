@@ -115,3 +115,39 @@ def test_learner_resumes_a_checkpoint_from_older_defaults_as_it_was_unless_its_c
     cfg = parse_args(["--run-dir", str(tmp_path), "--set", "target_update_period=250", "--replay-ratio", "32"])
     assert (cfg.dqn.target_update_period, cfg.dqn.double_dqn, cfg.replay_ratio) == (250, False, 32.0)
     assert parse_args(["--run-dir", str(tmp_path / "fresh")]).dqn == DQNConfig()  # no checkpoint: as asked
+
+
+def test_learner_init_starts_online_and_target_from_the_given_weights_but_a_resume_wins(tmp_path):
+    """--init (fine-tuning through facefind up): both networks start from the weights given; a run folder
+    with a checkpoint resumes from it instead."""
+    import torch
+
+    from facefind_common.rl import checkpoint as ckpt
+    from facefind_common.rl.pretrained import resolve_weights
+    from services.learner.learner import parse_args
+
+    assert parse_args(["--init", "pretrained:ptz"]).init == "pretrained:ptz"
+    shipped = ckpt.online_weights(resolve_weights("pretrained:ptz"))[0]
+    dqn = DQNConfig(torch_threads=1)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with bus.open_session("router", listen=[endpoint]) as session:
+        learner = Learner(LearnerConfig(rig="ptz", run_dir=tmp_path / "run", dqn=dqn, init="pretrained:ptz"),
+                          session)
+        try:
+            for name, value in shipped.items():
+                assert torch.equal(learner.dqn.online.state_dict()[name], value.float()), name
+                assert torch.equal(learner.dqn.target.state_dict()[name], value.float()), name
+            with torch.no_grad():
+                for p in learner.dqn.online.parameters():
+                    p.add_(1.0)  # what a checkpoint holds after some learning
+            ckpt.save(tmp_path / "run" / "checkpoint", learner.dqn, dqn.to_dict(), learner.counters, learner.rng)
+            saved = {k: v.clone() for k, v in learner.dqn.online.state_dict().items()}
+        finally:
+            learner.close()
+        again = Learner(LearnerConfig(rig="ptz", run_dir=tmp_path / "run", dqn=dqn, init="pretrained:ptz"), session)
+        try:  # the checkpoint is what resumes, not a second --init
+            assert again.counters["incarnation"] == 1
+            for name, value in saved.items():
+                assert torch.equal(again.dqn.online.state_dict()[name], value), name
+        finally:
+            again.close()

@@ -195,7 +195,7 @@ def test_the_live_view_sends_an_old_client_camera_images_and_calibrations(router
         clients = []
         try:
             for suffix in ("actor-0/image", "bridge/calibration"):
-                c = Client(view.port, [LEGACY_SUBPROTOCOL])
+                c = Client(view.port, [LEGACY_SUBPROTOCOL], timeout=30.0)  # a loaded machine: as long as the wait
                 clients.append(c)
                 assert c.status == 101 and c.headers["sec-websocket-protocol"] == LEGACY_SUBPROTOCOL
                 channel, payload = c.receive(suffix, 30)

@@ -330,8 +330,8 @@ def select_scenes(data: ds.CaptureData, persons: list[int] | None = None,
 
 
 def make_replay_env(dataset: str | Path | list | ds.CaptureData, rig: str | None = None,
-                    scenes: list[int] | None = None, persons: list[int] | None = None, variants: list[int] | None = None,
-                    augment=None, **kwargs) -> FaceFindEnv:
+                    scenes: list[int] | None = None, persons: list[int] | None = None,
+                    variants: list[int] | None = None, augment=None, **kwargs) -> FaceFindEnv:
     """A replay env over a capture. `persons` and `variants` select scenes (train on A, evaluate on B; the
     paper's PTZ protocol trains on one image set of each person and tests on the other). `augment`
     (rl.augment.AugmentConfig) perturbs the 84x84 states it returns; rewards stay the capture's."""

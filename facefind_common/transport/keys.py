@@ -8,13 +8,16 @@ select them, and the any-rig patterns the router's access control (transport/aut
 | facefind/<rig>/transitions/<actor>  | pub/sub    | Transitions    | BLOCK      | actor -> learner, recorder  |
 | facefind/<rig>/episodes/<actor>     | pub/sub    | EpisodeStats   | BLOCK      | actor -> learner, recorder  |
 | facefind/<rig>/weights              | pub/sub    | Weights        | DROP       | learner -> actors           |
-| facefind/<rig>/weights/latest       | queryable  | Weights, or a small "not modified" / "rate limited" reply | - | learner answers joiners |
+| facefind/<rig>/weights/latest       | queryable  | Weights (*)    | -          | learner answers joiners     |
 | facefind/<rig>/stats/<component>    | pub/sub    | Stats          | DROP       | any -> recorder             |
 | facefind/<rig>/eval                 | pub/sub    | EvalResult     | BLOCK      | evaluator -> recorder       |
 | facefind/<rig>/alive/<component>    | liveliness | (token)        | -          | every service               |
 | facefind/<rig>/control              | pub/sub    | Control        | BLOCK      | operator -> all of a rig    |
 | facefind/<rig>/control/<component>  | pub/sub    | Control        | BLOCK      | operator -> one component   |
 | facefind/<rig>/bridge/find          | queryable  | (find reply)   | -          | operator -> the ptz bridge  |
+
+(*) or a small "not modified" / "rate limited" reply (bus.AnswerLimits): a querier that names the version it
+has gets no second copy, and full answers are rationed per querier.
 
 Topics of the recording (no bus key; the recorder and the live view write them): <weights key>/header (the
 recorder's facefind.WeightsHeader records) and facefind/<rig>/membership (join/leave events).
