@@ -62,6 +62,9 @@ COLLECTORS = (*ACTORS, BRIDGE)  # everything that feeds the learner
 ADMISSION_REASONS = ("not_wanted", "over_quota", "over_total")  # the learner's door: valid but not taken
 
 
+PARTITION_SETTLE_S = 5.0  # > the 2 s stats period + the 3 s lease: what crossed before the link went down
+
+
 @dataclass
 class Config:
     partition_s: float = 30.0
@@ -357,9 +360,11 @@ class Harness:
             if acted <= 0:
                 raise Failed(f"{c} stopped acting during the partition (env_steps {start[c]['env_steps']} -> "
                              f"{end['env_steps']})")
-            versions = {v.get("weights_version") for _, v in history}
-            if versions != {version0[c]}:
-                raise Failed(f"{c} changed weights during the partition: {sorted(versions)} (had {version0[c]})")
+            # Its last weights: one version from a few seconds in (weights already on the wire at t_down, and
+            # the stats lagging by their period, may still land just after the link goes down; nothing later).
+            settled = {v.get("weights_version") for ts, v in history if ts >= t_down + PARTITION_SETTLE_S}
+            if len(settled) != 1 or min(settled) < version0[c]:
+                raise Failed(f"{c} changed weights during the partition: {sorted(settled)} (had {version0[c]})")
             buffered = max(int(v.get("buffered_segments", 0)) for _, v in history)
             bound = self.figures["actor_b0_buffer_segments"] if c == ACTORS[0] else 2000
             if buffered > bound:
