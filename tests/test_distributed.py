@@ -82,8 +82,10 @@ def test_router_learner_two_actors_learn_and_survive_kills(tmp_path):
 
             before = wait_for(learner_update_count, 10)
             assert before is not None
-            after = wait_for(lambda: (v := learner_update_count()) and v["updates"] > before["updates"] and v, 30)
-            assert after is not None and after["actors_live"] == 1
+            # The learner's own liveliness view may lag the test's by a stats period: wait for both.
+            after = wait_for(lambda: (v := learner_update_count()) and v["updates"] > before["updates"]
+                             and v["actors_live"] == 1 and v, 30)
+            assert after is not None, [c.tail() for c in children]
 
             # 3. SIGKILL the learner and restart it: it resumes from its checkpoint, versions continue. The
             # checkpoints are written in the background, so the kill waits for one to be on disk.
