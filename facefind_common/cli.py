@@ -184,7 +184,8 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("--seed", type=int, default=None,
                    help="seeds the learner (DQNConfig.seed) and the actors (each offsets it by its index); default 0")
     u.add_argument("--augment", type=_checked_text(augment_arg), default=None, metavar="KEY=VALUE,...",
-                   help="replay actors: augment states (brightness, contrast, noise_std, blur_sigma, shift_pad)")
+                   help="replay actors: augment states "
+                        "(brightness, contrast, noise_std, blur_sigma, shift_pad, mirror)")
     u.add_argument("--randomise", type=_checked_text(rl_args.randomise), default=None, metavar="KEY=VALUE,...",
                    help="live-sim actors: per-episode domain randomisation (facefind_common/sim/randomise.py)")
     u.set_defaults(func=_up)
@@ -240,10 +241,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="capture variants to train on, e.g. 0,1 (default: 0, or all the --dataset has)")
     t.add_argument("--eval-variant", type=cliargs.variants, default=None,
                    help="capture variant(s) to evaluate on (ptz: the paper's other image set, e.g. 1)")
-    t.add_argument("--eval-dataset", type=rl_args.capture_file, default=None,
-                   help="capture to evaluate on (default: --dataset, else captured on first use)")
+    t.add_argument("--eval-dataset", type=rl_args.capture_file, default=None, action="append",
+                   help="capture to evaluate on (default: --dataset, else captured on first use); repeat for "
+                        "several; --eval-persons defaults to every person they hold")
     t.add_argument("--augment", type=augment_arg, default=None, metavar="KEY=VALUE,...",
-                   help="augment training states: brightness, contrast, noise_std, blur_sigma, shift_pad")
+                   help="augment training states: brightness, contrast, noise_std, blur_sigma, shift_pad, mirror (ptz)")
     t.add_argument("--randomise", type=rl_args.randomise, default=None, metavar="KEY=VALUE,...",
                    help="--env sim: per-episode domain randomisation (facefind_common/sim/randomise.py)")
     t.add_argument("--init", type=rl_args.weights, default=None, metavar="WEIGHTS",

@@ -91,6 +91,27 @@ def test_train_evaluates_on_the_other_variant_and_records_it(two_variant_capture
     assert data.variants.get("train") == "1" and data.label("train") == "train (persons 0) on variant 1"
 
 
+def test_train_validates_on_several_captures_and_their_persons(two_variant_capture, tmp_path):
+    """--eval-dataset repeats (validation photos apart from the training ones); without --eval-persons the
+    evaluation runs on every person those captures hold, and the evaluations say so."""
+    from facefind_common.rl import train
+
+    grid = small_ptz_grid()
+    val = [make_capture(tmp_path / f"val{i}.mcap", grid, centred_at((2 + i, 5), scale=0.05),
+                        scenes=[{"person": 500 + i, "variant": 0}]) for i in range(2)]
+    args = Namespace(set=["learning_starts=60", "eval_every_updates=100", "progress_every_steps=100"],
+                     total_env_steps=160, resume=None, run_dir=tmp_path / "run", persons=None, eval_persons=None,
+                     env="replay", rig="ptz", dataset=[two_variant_capture], variants=None, eval_variant=None,
+                     eval_dataset=val, augment=None, init=None, randomise=None, until_success=None)
+    assert train.run(args) == 0
+    env_desc = json.loads((tmp_path / "run" / "config.json").read_text())["env"]
+    assert env_desc["persons"] == [0, 1] and env_desc["eval_persons"] == [500, 501]
+    assert env_desc["eval_dataset"] == [str(v) for v in val]
+    evals = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()
+             if '"eval' in line]
+    assert evals, "no evaluation was logged"
+
+
 # --- replay augmentation (rl/augment.py) -------------------------------------------------------------------
 
 def _frames(n=4, value=100):
@@ -134,6 +155,37 @@ def test_drq_shift_moves_content_by_the_pad():
     for img in rand[:, 0]:
         (r, c), = np.argwhere(img == 255)
         assert abs(r - 40) <= 4 and abs(c - 40) <= 4
+
+
+def test_mirror_runs_the_mirror_image_scene_exactly(two_variant_capture):
+    """augment mirror=1: every state flipped left-right and the pan actions swapped, step for step the same
+    episode as the scene itself driven with the opposite pans; tilt actions stay; not for a grid without a
+    symmetric pan axis."""
+    from facefind_common.core.grid import Axis, PoseGrid
+    from facefind_common.envs.augment import mirror_actions
+
+    plain = make_replay_env(two_variant_capture, persons=[0], variants=[0])
+    mirror = make_replay_env(two_variant_capture, persons=[0], variants=[0], augment=AugmentConfig(mirror=1.0))
+    start = plain.unwrapped.grid.flat((3, 5))
+    o_plain, _ = plain.reset(options={"start": start})
+    o_mirror, info = mirror.reset(options={"start": start})
+    assert info["mirrored"] and np.array_equal(o_mirror, np.flip(o_plain, axis=1))
+    assert not np.array_equal(o_mirror, o_plain)
+    twin = {4: 7, 5: 6, 6: 5, 7: 4}  # -4pi/75 <-> +4pi/75 pan, -pi/75 <-> +pi/75 pan
+    for a in (6, 6, 2, 4, 1, 7):
+        op, rp, tp, up, _ = plain.step(twin.get(a, a))
+        om, rm, tm, um, _ = mirror.step(a)
+        assert np.array_equal(om, np.flip(op, axis=1)) and (rm, tm, um) == (rp, tp, up)
+        if tp or up:
+            break
+    assert mirror_actions(plain.unwrapped.grid) == [0, 1, 2, 3, 7, 6, 5, 4]
+    lopsided = PoseGrid("ptz", (Axis("pan", -0.2, 0.05, 5, "rad"), Axis("tilt", -0.2, 0.05, 5, "rad")))
+    with pytest.raises(ValueError, match="symmetric"):
+        mirror_actions(lopsided)
+    with pytest.raises(ValueError, match="ptz"):
+        mirror_actions(PoseGrid("arm", (Axis("y", 0.0, 0.1, 3, "m"),)))
+    with pytest.raises(ValueError, match="probability"):
+        AugmentConfig(mirror=1.5)
 
 
 def test_augmented_env_keeps_rewards_and_changes_observations(two_variant_capture):

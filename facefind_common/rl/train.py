@@ -124,6 +124,13 @@ def example_episode(env, learner, start: int, episode: int) -> list[wire.Message
     return [seg, stats]
 
 
+def _paths(value) -> list[str]:
+    """--dataset/--eval-dataset: a list (the command line's, repeatable), one path or None."""
+    if not value:
+        return []
+    return [str(d) for d in (value if isinstance(value, list | tuple) else [value]) if d]
+
+
 def _variants(text: str | None) -> list[int] | None:
     """'0,1' -> [0, 1] (--variants, --eval-variant); None stays None (every variant the capture has)."""
     from facefind_common.envs.capture import parse_persons
@@ -189,8 +196,8 @@ def run(args) -> int:
     else:
         cfg = DQNConfig(**overrides)
         # --dataset: a list (the command line's, repeatable) or one path
-        datasets = [str(d) for d in (args.dataset if isinstance(args.dataset, list | tuple) else [args.dataset])
-                    if d] if args.dataset else []
+        datasets = _paths(args.dataset)
+        eval_datasets = _paths(getattr(args, "eval_dataset", None))
         if args.persons is None and datasets:  # every person the captures hold (photo captures: their ids)
             from facefind_common.envs.dataset import load_all
 
@@ -202,6 +209,10 @@ def run(args) -> int:
 
         check_training_persons(persons)  # faces reserved for testing are never trained on
         eval_persons = parse_persons(args.eval_persons) if args.eval_persons else None
+        if eval_persons is None and eval_datasets:  # a separate validation capture: every person it holds
+            from facefind_common.envs.dataset import load_all
+
+            eval_persons = tuple(dict.fromkeys(int(s["person"]) for s in load_all(eval_datasets).meta["scenes"]))
         env_desc = {"kind": args.env, "rig": args.rig, "persons": list(persons),
                     "eval_persons": list(eval_persons) if eval_persons else None,
                     # several --dataset: their scenes side by side (dataset.load_all)
@@ -209,7 +220,8 @@ def run(args) -> int:
                     # the paper's PTZ protocol (4.2): train on some capture variants, test on another
                     "variants": _variants(getattr(args, "variants", None)),
                     "eval_variants": _variants(getattr(args, "eval_variant", None)),
-                    "eval_dataset": str(args.eval_dataset) if getattr(args, "eval_dataset", None) else None,
+                    "eval_dataset": (eval_datasets if len(eval_datasets) > 1 else eval_datasets[0])
+                    if eval_datasets else None,
                     "augment": getattr(args, "augment", None) and args.augment.to_dict(),
                     "init": getattr(args, "init", None),
                     "randomise": getattr(args, "randomise", None) and args.randomise.to_dict()}

@@ -418,7 +418,8 @@ def parse_args(argv=None) -> tuple[ActorConfig, argparse.Namespace]:
     from facefind_common.envs.augment import augment_arg
 
     p.add_argument("--augment", type=augment_arg, default=None, metavar="KEY=VALUE,...",
-                   help="replay actors: augment states (brightness, contrast, noise_std, blur_sigma, shift_pad)")
+                   help="replay actors: augment states "
+                        "(brightness, contrast, noise_std, blur_sigma, shift_pad, mirror)")
     p.add_argument("--randomise", type=rl_args.randomise, default=None, metavar="KEY=VALUE,...",
                    help="sim actors: per-episode domain randomisation (facefind_common/sim/randomise.py)")
     p.add_argument("--eval-variant", type=cliargs.variants, default=None,
