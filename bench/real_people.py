@@ -146,7 +146,8 @@ def fetch(package: str) -> Path:
             subprocess.run([sys.executable, "-m", "pip", "download", "--no-deps", *how, spec, "-d", tmp],
                            check=True, stdout=subprocess.DEVNULL)
         elif kind == "npm":
-            subprocess.run(["npm", "pack", "--silent", spec, "--pack-destination", tmp], check=True, stdout=subprocess.DEVNULL)
+            subprocess.run(["npm", "pack", "--silent", spec, "--pack-destination", tmp], check=True,
+                           stdout=subprocess.DEVNULL)
         else:
             raise ValueError(f"{package}: not a downloadable archive")
         (archive,) = [p for p in Path(tmp).iterdir()]
