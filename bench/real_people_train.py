@@ -526,7 +526,9 @@ def composite(index: int, people: list[RealPhoto], out_dir: Path) -> RealPhoto |
     bg = load_background(bg_name)
     if bg is None:
         return None
-    crop, alpha, (fx, fy, fw, fh) = _cutouts.setdefault(photo.name, cutout(photo))
+    if photo.name not in _cutouts:  # GrabCut once per person
+        _cutouts[photo.name] = cutout(photo)
+    crop, alpha, (fx, fy, fw, fh) = _cutouts[photo.name]
     H = int(rng.uniform(900, 1300))
     bg = cv2.resize(bg, (max(int(bg.shape[1] * H / bg.shape[0]), int(0.9 * H)), H), interpolation=cv2.INTER_LINEAR)
     if rng.random() < 0.5:
