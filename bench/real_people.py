@@ -123,6 +123,18 @@ PHOTOS: tuple[RealPhoto, ...] = (
 )
 
 
+def mirrored(f: Path, persons, dest: Path) -> tuple[Path, tuple]:
+    """The photo flipped left-right, written to dest (once), and its person boxes flipped with it."""
+    import cv2
+
+    img = cv2.imread(str(f), cv2.IMREAD_COLOR)
+    if not dest.exists():
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(dest), cv2.flip(img, 1))
+    w = img.shape[1]
+    return dest, tuple((w - x1, y0, w - x0, y1) for x0, y0, x1, y1 in persons)
+
+
 def archive_dir(package: str) -> Path:
     return PACKAGES / package.replace(":", "-").replace("==", "-").replace("@", "-").replace("/", "_")
 
@@ -200,15 +212,9 @@ def capture_for(photo: RealPhoto, cache: Path, workers: int, outside: str = "edg
 
     from facefind_common.envs.photo import PhotoCaptureSpec, PhotoSource, photo_capture, sha256_file
 
-    f = photo.file()
-    persons = photo.persons
+    f, persons = photo.file(), photo.persons
     if photo.mirror:  # a flipped copy beside the captures: its own file, SHA-256 and person id
-        img = cv2.imread(str(f), cv2.IMREAD_COLOR)
-        cache.mkdir(parents=True, exist_ok=True)
-        f = cache / f"{photo.name}.png"
-        cv2.imwrite(str(f), cv2.flip(img, 1))
-        w = img.shape[1]
-        persons = tuple((w - x1, y0, w - x0, y1) for x0, y0, x1, y1 in persons)
+        f, persons = mirrored(f, persons, cache / f"{photo.name}.png")
     digest = sha256_file(f)
     width = cv2.imread(str(f), cv2.IMREAD_UNCHANGED).shape[1]
     source = PhotoSource(str(f), "pinhole", hfov_deg=round(photo.hfov_deg(width), 4),

@@ -433,11 +433,7 @@ def capture(photo: RealPhoto, k: int, out_dir: Path, workers: int) -> Path | Non
     p = placement(photo, k, width, height)
     persons = photo.persons
     if p["mirror"]:
-        f = out_dir / "mirrored" / f"{photo.name}.png"
-        f.parent.mkdir(parents=True, exist_ok=True)
-        if not f.exists():
-            cv2.imwrite(str(f), cv2.flip(img, 1))
-        persons = tuple((width - x1, y0, width - x0, y1) for x0, y0, x1, y1 in persons)
+        f, persons = real_people.mirrored(f, persons, out_dir / "mirrored" / f"{photo.name}.png")
     source = PhotoSource(
         str(f),
         "pinhole",

@@ -131,6 +131,13 @@ def _paths(value) -> list[str]:
     return [str(d) for d in (value if isinstance(value, list | tuple) else [value]) if d]
 
 
+def _persons_in(paths: list[str]) -> tuple[int, ...]:
+    """Every person the captures hold, in their order: from the metadata alone (the frames load with the env)."""
+    from facefind_common.envs.dataset import read_meta
+
+    return tuple(dict.fromkeys(int(s["person"]) for p in paths for s in read_meta(p)["scenes"]))
+
+
 def _variants(text: str | None) -> list[int] | None:
     """'0,1' -> [0, 1] (--variants, --eval-variant); None stays None (every variant the capture has)."""
     from facefind_common.envs.capture import parse_persons
@@ -199,10 +206,7 @@ def run(args) -> int:
         datasets = _paths(args.dataset)
         eval_datasets = _paths(getattr(args, "eval_dataset", None))
         if args.persons is None and datasets:  # every person the captures hold (photo captures: their ids)
-            from facefind_common.envs.dataset import load_all
-
-            scenes = load_all(datasets).meta["scenes"]
-            persons = tuple(dict.fromkeys(int(s["person"]) for s in scenes))
+            persons = _persons_in(datasets)
         else:
             persons = parse_persons(args.persons or "0")
         from facefind_common.sim.persons import check_training_persons
@@ -210,9 +214,7 @@ def run(args) -> int:
         check_training_persons(persons)  # faces reserved for testing are never trained on
         eval_persons = parse_persons(args.eval_persons) if args.eval_persons else None
         if eval_persons is None and eval_datasets:  # a separate validation capture: every person it holds
-            from facefind_common.envs.dataset import load_all
-
-            eval_persons = tuple(dict.fromkeys(int(s["person"]) for s in load_all(eval_datasets).meta["scenes"]))
+            eval_persons = _persons_in(eval_datasets)
         env_desc = {"kind": args.env, "rig": args.rig, "persons": list(persons),
                     "eval_persons": list(eval_persons) if eval_persons else None,
                     # several --dataset: their scenes side by side (dataset.load_all)
